@@ -1,0 +1,1 @@
+"""jaxpose: differentiable satellite pose estimation in JAX (Chen et al., ICCVW 2019)."""

@@ -1,0 +1,38 @@
+"""Camera, rotations and projection in the SPEED convention."""
+
+from jaxpose.geometry.camera import Camera
+from jaxpose.geometry.projection import camera_to_pixels, depth, distort, project, project_rotmat, transform
+from jaxpose.geometry.rotations import (
+    quat_conjugate,
+    quat_multiply,
+    quat_normalize,
+    quat_to_rotmat,
+    quat_to_rotvec,
+    rotation_angle_between,
+    rotmat_to_quat,
+    rotmat_to_rotvec,
+    rotvec_to_quat,
+    rotvec_to_rotmat,
+    skew,
+)
+
+__all__ = [
+    "Camera",
+    "camera_to_pixels",
+    "depth",
+    "distort",
+    "project",
+    "project_rotmat",
+    "quat_conjugate",
+    "quat_multiply",
+    "quat_normalize",
+    "quat_to_rotmat",
+    "quat_to_rotvec",
+    "rotation_angle_between",
+    "rotmat_to_quat",
+    "rotmat_to_rotvec",
+    "rotvec_to_quat",
+    "rotvec_to_rotmat",
+    "skew",
+    "transform",
+]
