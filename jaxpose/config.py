@@ -1,0 +1,208 @@
+"""Experiment configuration: YAML files loaded into typed, frozen dataclasses.
+
+One ``Config`` holds a section per pipeline stage. A YAML file sets any subset of the
+fields; ``--set section.field=value`` overrides on the command line (the value is parsed
+as YAML, so ``--set data.scale=0.5`` gives a float and ``--set data.skip_bad=true`` a
+bool). Unknown keys and values of the wrong type are errors that name the valid keys or
+the expected type, so a typo never silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from pathlib import Path
+from typing import Any, Literal, Sequence, TypeVar
+
+import yaml
+
+from jaxpose.errors import JaxposeInputError
+
+T = TypeVar("T")
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Where the images are and how they are read."""
+
+    root: str = "data/synthetic"  # a SPEED or SPEED+ folder (layout detected)
+    scale: float = 1.0  # images are resized by this on reading; K is scaled to match
+    n_folds: int = 6
+    skip_bad: bool = False  # log and skip unreadable images and bad label entries
+
+
+@dataclasses.dataclass(frozen=True)
+class SyntheticConfig:
+    """The synthetic set that is generated when ``data.root`` does not exist yet."""
+
+    n: int = 1200
+    seed: int = 0
+    scale: float = 0.25
+
+
+@dataclasses.dataclass(frozen=True)
+class LandmarksConfig:
+    """Triangulation of the landmark model and the ground-truth boxes built on it."""
+
+    annotations: str = "landmarks_2d.json"  # relative to data.root unless absolute
+    margin: float = 0.1  # ground-truth boxes grow by this fraction of their size per side
+    min_views: int = 2
+    min_ray_angle_deg: float = 1.0  # a landmark seen from directions closer than this is degenerate
+    max_steps: int = 200
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    data: DataConfig = DataConfig()
+    synthetic: SyntheticConfig = SyntheticConfig()
+    landmarks: LandmarksConfig = LandmarksConfig()
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    """``value`` as type ``tp``, or an error naming ``where`` and the expected type."""
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise JaxposeInputError(f"{where}: expected a mapping of {tp.__name__} fields, got {value!r}")
+        return _build(tp, value, where)
+    if origin is Literal:
+        if value not in typing.get_args(tp):
+            raise JaxposeInputError(f"{where}: {value!r} is not one of {list(typing.get_args(tp))}")
+        return value
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, where)
+            except JaxposeInputError:
+                pass
+        raise JaxposeInputError(f"{where}: {value!r} fits none of {_type_name(tp)}")
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise JaxposeInputError(f"{where}: expected a list, got {value!r}")
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise JaxposeInputError(f"{where}: expected {len(args)} values, got {len(value)}")
+        return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(args, value)))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise JaxposeInputError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise JaxposeInputError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise JaxposeInputError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise JaxposeInputError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise TypeError(f"{where}: unsupported config field type {tp!r}")
+
+
+def _build(cls: type[T], values: dict, where: str, base: Any = None) -> T:
+    """``base`` (default: ``cls()``) with the fields in ``values`` replaced."""
+    base = cls() if base is None else base
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(values) - set(names))
+    if unknown:
+        raise JaxposeInputError(
+            f"{where}: unknown key(s) {unknown}; valid keys of {cls.__name__} are {names}"
+        )
+    kwargs = {}
+    for name, value in values.items():
+        key = f"{where}.{name}"
+        default = getattr(base, name)
+        if dataclasses.is_dataclass(default) and isinstance(value, dict):
+            # A section given in part keeps the rest of its defaults.
+            kwargs[name] = _build(type(default), value, key, base=default)
+        else:
+            kwargs[name] = _coerce(value, hints[name], key)
+    return dataclasses.replace(base, **kwargs)
+
+
+def _set_path(tree: dict, dotted: str, value: Any) -> None:
+    *parents, leaf = dotted.split(".")
+    node = tree
+    for p in parents:
+        node = node.setdefault(p, {})
+        if not isinstance(node, dict):
+            raise JaxposeInputError(f"--set {dotted}: {p!r} is a value, not a section")
+    node[leaf] = value
+
+
+def parse_overrides(overrides: Sequence[str]) -> dict:
+    """``["a.b=1", "c=x"]`` -> ``{"a": {"b": 1}, "c": "x"}``, values parsed as YAML."""
+    tree: dict = {}
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise JaxposeInputError(f"--set {item!r}: expected section.field=value")
+        try:
+            value = yaml.safe_load(raw) if raw != "" else ""
+        except yaml.YAMLError as e:
+            raise JaxposeInputError(f"--set {item!r}: value is not valid YAML ({e})") from e
+        _set_path(tree, key.strip(), value)
+    return tree
+
+
+def _merge(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_config(
+    path: str | Path | None = None, overrides: Sequence[str] = (), cls: type[T] = Config
+) -> T:
+    """Defaults, then the YAML file at ``path``, then the ``--set`` overrides."""
+    values: dict = {}
+    where = "config"
+    if path is not None:
+        path = Path(path)
+        where = str(path)
+        try:
+            loaded = yaml.safe_load(path.read_text())
+        except OSError as e:
+            raise JaxposeInputError(f"{path}: cannot read config ({e})") from e
+        except yaml.YAMLError as e:
+            raise JaxposeInputError(f"{path}: malformed YAML ({e})") from e
+        if loaded is not None and not isinstance(loaded, dict):
+            raise JaxposeInputError(f"{path}: expected a mapping of sections at the top level")
+        values = loaded or {}
+    values = _merge(values, parse_overrides(overrides))
+    return _build(cls, values, where)
+
+
+def config_to_dict(cfg: Any) -> dict:
+    """Plain nested dict (for writing next to a run's outputs)."""
+    return dataclasses.asdict(cfg)
+
+
+def add_config_arguments(parser) -> None:
+    """The ``--config`` and ``--set`` flags every experiment takes."""
+    parser.add_argument("--config", default=None, help="YAML config file (default: built-in defaults)")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="override one config field, e.g. --set landmarks.margin=0.1 (repeatable)",
+    )
