@@ -1,0 +1,51 @@
+from pathlib import Path
+
+import pytest
+
+from jaxpose.config import Config, load_config, parse_overrides
+from jaxpose.errors import JaxposeInputError
+
+
+def test_default_yaml_spells_out_the_defaults():
+    assert load_config(Path(__file__).parents[1] / "configs" / "default.yaml") == Config()
+
+
+def test_file_then_overrides(tmp_path):
+    (tmp_path / "c.yaml").write_text("data:\n  root: /x/speed\nlandmarks:\n  margin: 0.2\n")
+    cfg = load_config(tmp_path / "c.yaml", ["landmarks.margin=0.05", "data.skip_bad=true"])
+    assert cfg.data.root == "/x/speed" and cfg.data.skip_bad is True
+    assert cfg.landmarks.margin == 0.05
+    assert cfg.landmarks.min_views == Config().landmarks.min_views  # untouched fields keep defaults
+    with pytest.raises(Exception):
+        cfg.data.root = "y"  # frozen
+
+
+def test_int_is_accepted_as_float():
+    assert load_config(overrides=["data.scale=1"]).data.scale == 1.0
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["landmarks.marign=0.1"], r"unknown key\(s\) \['marign'\]; valid keys of LandmarksConfig are \['annotations', 'margin'"),
+        (["dta.root=x"], r"unknown key\(s\) \['dta'\]; valid keys of Config are \['data'"),
+        (["data.scale=big"], "config.data.scale: expected a number"),
+        (["data.n_folds=2.5"], "config.data.n_folds: expected an integer"),
+        (["data.skip_bad=1"], "expected true or false"),
+        (["data=3"], "expected a mapping"),
+        (["novalue"], "expected section.field=value"),
+    ],
+)
+def test_bad_keys_and_types_are_named(overrides, message):
+    with pytest.raises(JaxposeInputError, match=message):
+        load_config(overrides=overrides)
+
+
+def test_unknown_key_in_file_names_the_file(tmp_path):
+    (tmp_path / "bad.yaml").write_text("landmarks:\n  margn: 0.1\n")
+    with pytest.raises(JaxposeInputError, match=r"bad.yaml.landmarks: unknown key"):
+        load_config(tmp_path / "bad.yaml")
+
+
+def test_parse_overrides_yaml_values():
+    assert parse_overrides(["a.b=1", "a.c=[1, 2]", "d=hello"]) == {"a": {"b": 1, "c": [1, 2]}, "d": "hello"}
