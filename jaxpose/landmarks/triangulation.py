@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 from pathlib import Path
 
 import cv2
@@ -21,6 +22,8 @@ from jaxtyping import Array, Bool, Float
 from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry import Camera, project, quat_to_rotmat
 from jaxpose.io import atomic_write_json
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -164,6 +167,10 @@ def reprojection_residuals(
     return jnp.where(mask[..., None], r, 0.0)
 
 
+def _residuals_fn(X, args):
+    return reprojection_residuals(X, *args)
+
+
 def triangulate(
     ann: Annotations,
     q: np.ndarray,
@@ -176,19 +183,16 @@ def triangulate(
 ) -> Landmarks:
     """Triangulate every landmark from the annotated views with their known poses."""
     X0 = triangulate_linear(ann, q, t, camera, min_views=min_views, min_ray_angle_deg=min_ray_angle_deg)
-    z = jnp.asarray(np.nan_to_num(ann.points))
-    mask = jnp.asarray(ann.mask)
-    qj, tj = jnp.asarray(q), jnp.asarray(t)
-
-    def fn(X, _):
-        return reprojection_residuals(X, z, mask, qj, tj, camera)
-
+    args = (jnp.asarray(np.nan_to_num(ann.points)), jnp.asarray(ann.mask), jnp.asarray(q), jnp.asarray(t), camera)
     solver = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
-    sol = optx.least_squares(fn, solver, jnp.asarray(X0), max_steps=max_steps, throw=False)
+    # Data goes in through ``args`` so that optimistix's compiled solve is reused across calls.
+    sol = optx.least_squares(_residuals_fn, solver, jnp.asarray(X0), args, max_steps=max_steps, throw=False)
     X = np.asarray(sol.value)
+    if sol.result != optx.RESULTS.successful:
+        log.warning("triangulation stopped before converging (%s steps)", int(sol.stats["num_steps"]))
     if not np.all(np.isfinite(X)):
         raise JaxposeInputError("triangulation diverged (non-finite landmarks); check the annotations")
-    r = np.asarray(fn(jnp.asarray(X), None))
+    r = np.asarray(_residuals_fn(jnp.asarray(X), args))
     sq = np.sum(r**2, axis=-1)
     n_views = ann.mask.sum(axis=0)
     rms = np.sqrt(sq.sum(axis=0) / n_views)
