@@ -163,3 +163,12 @@ def test_writer_refuses_nan(tmp_path):
     with pytest.raises(JaxposeInputError, match="non-finite pose for 'a.jpg'"):
         write_submission(tmp_path / "s.csv", ["a.jpg"], np.array([[np.nan, 0, 0, 0]]), np.array([[0, 0, 5.0]]))
     assert not (tmp_path / "s.csv").exists()
+
+
+def test_pose_report_medians_of_scores():
+    q_gt = np.stack([ID] * 3)
+    q = np.stack([ID, rot_about([0, 0, 1], 1), rot_about([0, 0, 1], 5)])
+    t = np.tile([0.0, 0.0, 10.0], (3, 1))
+    r = pose_report(q_gt, t, q, t)
+    assert r["S_R_median"] == pytest.approx(np.radians(1)) and r["S_T_median"] == 0.0
+    assert r["S_spec2021_median"] == pytest.approx(np.radians(1))

@@ -61,8 +61,9 @@ def spec2021_score(q_gt, t_gt, q, t) -> Float[Array, "*b"]:
 def pose_report(q_gt, t_gt, q, t) -> dict:
     """Every pose score over a set of images, as plain floats (means, medians, per-axis).
 
-    The keys are the ones the reports and the scorer print: S, S_R, S_T, S_spec2021,
-    E_R_deg_mean/median, E_T_m_mean/median, t_abs_m_mean/median (per axis x, y, z).
+    The keys are the ones the reports and the scorer print: the means S, S_R, S_T,
+    S_spec2021 (the challenge scores) and their ``_median``s, E_R_deg_mean/median,
+    E_T_m_mean/median, t_abs_m_mean/median (per axis x, y, z).
     """
     q_gt, t_gt, q, t = (np.asarray(a, dtype=np.float64) for a in (q_gt, t_gt, q, t))
     s_r = np.asarray(rotation_error_rad(q_gt, q))
@@ -70,12 +71,17 @@ def pose_report(q_gt, t_gt, q, t) -> dict:
     e_r = np.degrees(s_r)
     e_t = np.asarray(translation_error(t_gt, t))
     t_abs = np.abs(t_gt - t)
+    s_spec = np.asarray(spec2021_score(q_gt, t_gt, q, t))
     return {
         "n_images": int(q_gt.shape[0]),
         "S": float(np.mean(s_r + s_t)),
         "S_R": float(np.mean(s_r)),
         "S_T": float(np.mean(s_t)),
-        "S_spec2021": float(np.mean(np.asarray(spec2021_score(q_gt, t_gt, q, t)))),
+        "S_spec2021": float(np.mean(s_spec)),
+        "S_median": float(np.median(s_r + s_t)),
+        "S_R_median": float(np.median(s_r)),
+        "S_T_median": float(np.median(s_t)),
+        "S_spec2021_median": float(np.median(s_spec)),
         "E_R_deg_mean": float(np.mean(e_r)),
         "E_R_deg_median": float(np.median(e_r)),
         "E_T_m_mean": float(np.mean(e_t)),
