@@ -10,11 +10,11 @@ scoring test) are ignored; a labelled image without a row is an error.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 import numpy as np
 
+from experiments.cli import run_and_report
 from jaxpose.data import read_labels
 from jaxpose.errors import JaxposeInputError
 from jaxpose.metrics import pose_report, read_submission
@@ -40,13 +40,7 @@ def main(argv=None) -> int:
     parser.add_argument("--gt", required=True, help="label JSON (train.json format: filename, q_vbs2tango, r_Vo2To_vbs_true)")
     parser.add_argument("--pred", required=True, help="submission CSV: filename,q0,q1,q2,q3,x,y,z per row, no header")
     args = parser.parse_args(argv)
-    try:
-        report = score(args.gt, args.pred)
-    except JaxposeInputError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps(report))
-    return 0
+    return run_and_report(lambda: score(args.gt, args.pred))
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from experiments.cli import run_and_report
 from jaxpose.config import add_config_arguments, load_config
 from jaxpose.data import open_split
 from jaxpose.errors import JaxposeInputError
@@ -49,13 +50,21 @@ def run(cfg, out: Path) -> dict:
     print(f"{'landmark':<12} {'x':>9} {'y':>9} {'z':>9}  views  rms_px")
     for name, p, n, r in zip(lm.names, lm.points, lm.n_views, lm.rms_px):
         print(f"{name:<12} {p[0]:9.5f} {p[1]:9.5f} {p[2]:9.5f}  {int(n):5d}  {r:6.3f}")
-    return {
+    summary = {
         "out": str(out),
         "n_images": len(ann.filenames),
         "n_landmarks": len(lm.names),
         "rms_px_mean": float(np.mean(lm.rms_px)),
         "rms_px_max": float(np.max(lm.rms_px)),
     }
+    # A synthetic set records the model it was rendered from: report how close we came.
+    meta = root / "synthetic_meta.json"
+    if meta.is_file():
+        model = np.asarray(json.loads(meta.read_text()).get("landmarks_m", []), dtype=np.float64)
+        if model.shape == lm.points.shape:
+            err_mm = 1000 * np.linalg.norm(lm.points - model, axis=1)
+            summary |= {"err_mm_vs_model_mean": float(err_mm.mean()), "err_mm_vs_model_max": float(err_mm.max())}
+    return summary
 
 
 def main(argv=None) -> int:
@@ -64,14 +73,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="runs/landmarks/landmarks.json", help="where to write landmarks.json")
     args = parser.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
-    try:
-        cfg = load_config(args.config, args.overrides)
-        summary = run(cfg, Path(args.out))
-    except JaxposeInputError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps(summary))
-    return 0
+    return run_and_report(lambda: run(load_config(args.config, args.overrides), Path(args.out)))
 
 
 if __name__ == "__main__":

@@ -203,3 +203,17 @@ def test_boxes_relaxed_and_clipped():
     boxes = np.asarray(landmark_boxes(uv, cam, margin=0.1))
     np.testing.assert_allclose(boxes[0], [8.0, 9.0, 32.0, 21.0])
     np.testing.assert_allclose(boxes[1], [87.0, -0.5, 99.5, 35.0])
+
+
+def test_triangulation_from_the_synthetic_set(tmp_path, capsys):
+    """The generator's simulated annotations (9 close-ups, 1 px clicks at full resolution)
+    triangulate to within 5 mm of the model the images were rendered from."""
+    from jaxpose.data.synthetic import write_dataset
+
+    write_dataset(tmp_path / "syn", n=40, seed=5, scale=0.25, progress=False)
+    out = tmp_path / "landmarks.json"
+    assert triangulate_cli.main(["--set", f"data.root={tmp_path / 'syn'}", "--out", str(out)]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    err_mm = 1000 * np.linalg.norm(read_landmarks(out).points - TANGO_LANDMARKS, axis=1)
+    assert err_mm.max() < 5.0, err_mm
+    assert summary["err_mm_vs_model_max"] == pytest.approx(err_mm.max())
