@@ -1,7 +1,15 @@
 """Camera, rotations and projection in the SPEED convention."""
 
 from jaxpose.geometry.camera import Camera
-from jaxpose.geometry.projection import camera_to_pixels, depth, distort, project, project_rotmat, transform
+from jaxpose.geometry.projection import (
+    camera_to_pixels,
+    depth,
+    distort,
+    distort_xy,
+    project,
+    project_rotmat,
+    transform,
+)
 from jaxpose.geometry.rotations import (
     quat_conjugate,
     quat_multiply,
@@ -21,6 +29,7 @@ __all__ = [
     "camera_to_pixels",
     "depth",
     "distort",
+    "distort_xy",
     "project",
     "project_rotmat",
     "quat_conjugate",

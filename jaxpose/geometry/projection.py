@@ -20,15 +20,20 @@ def transform(
     return jnp.einsum("...ij,...nj->...ni", R, X) + t[..., None, :]
 
 
-def distort(xn: Float[Array, "*batch n 2"], dist: Float[Array, "5"]) -> Float[Array, "*batch n 2"]:
-    """OpenCV radial-tangential distortion of normalised coordinates."""
+def distort_xy(x: Float[Array, "*n"], y: Float[Array, "*n"], dist: Float[Array, "5"]):
+    """OpenCV radial-tangential distortion (k1, k2, p1, p2, k3) of normalised coordinates,
+    by component: callers that keep u and v in separate arrays (the LM residual) use it as is."""
     k1, k2, p1, p2, k3 = (dist[i] for i in range(5))
-    x, y = xn[..., 0], xn[..., 1]
     r2 = x * x + y * y
     radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
     xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
     yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-    return jnp.stack([xd, yd], axis=-1)
+    return xd, yd
+
+
+def distort(xn: Float[Array, "*batch n 2"], dist: Float[Array, "5"]) -> Float[Array, "*batch n 2"]:
+    """OpenCV radial-tangential distortion of normalised coordinates."""
+    return jnp.stack(distort_xy(xn[..., 0], xn[..., 1], dist), axis=-1)
 
 
 def camera_to_pixels(
