@@ -18,6 +18,7 @@ from typing import Any, Literal, Sequence, TypeVar
 import yaml
 
 from jaxpose.errors import JaxposeInputError
+from jaxpose.pose.config import RefineConfig
 
 T = TypeVar("T")
 
@@ -57,6 +58,7 @@ class Config:
     data: DataConfig = DataConfig()
     synthetic: SyntheticConfig = SyntheticConfig()
     landmarks: LandmarksConfig = LandmarksConfig()
+    pose: RefineConfig = RefineConfig()
 
 
 def _type_name(tp: Any) -> str:
@@ -69,7 +71,7 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise JaxposeInputError(f"{where}: expected a mapping of {tp.__name__} fields, got {value!r}")
-        return _build(tp, value, where)
+        return build_config(tp, value, where)
     if origin is Literal:
         if value not in typing.get_args(tp):
             raise JaxposeInputError(f"{where}: {value!r} is not one of {list(typing.get_args(tp))}")
@@ -114,7 +116,7 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     raise TypeError(f"{where}: unsupported config field type {tp!r}")
 
 
-def _build(cls: type[T], values: dict, where: str, base: Any = None) -> T:
+def build_config(cls: type[T], values: dict, where: str, base: Any = None) -> T:
     """``base`` (default: ``cls()``) with the fields in ``values`` replaced."""
     base = cls() if base is None else base
     hints = typing.get_type_hints(cls)
@@ -130,7 +132,7 @@ def _build(cls: type[T], values: dict, where: str, base: Any = None) -> T:
         default = getattr(base, name)
         if dataclasses.is_dataclass(default) and isinstance(value, dict):
             # A section given in part keeps the rest of its defaults.
-            kwargs[name] = _build(type(default), value, key, base=default)
+            kwargs[name] = build_config(type(default), value, key, base=default)
         else:
             kwargs[name] = _coerce(value, hints[name], key)
     return dataclasses.replace(base, **kwargs)
@@ -187,7 +189,7 @@ def load_config(
             raise JaxposeInputError(f"{path}: expected a mapping of sections at the top level")
         values = loaded or {}
     values = _merge(values, parse_overrides(overrides))
-    return _build(cls, values, where)
+    return build_config(cls, values, where)
 
 
 def config_to_dict(cfg: Any) -> dict:

@@ -38,6 +38,7 @@ from jaxpose.data.tango import (
 )
 from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry.camera import SPEED_PIXEL_PITCH_M, Camera
+from jaxpose.geometry.host import camera_to_pixels_np, project_np, quat_to_rotmat_np
 from jaxpose.io import atomic_write, atomic_write_json
 
 GENERATOR_VERSION = "2"
@@ -76,30 +77,6 @@ _MODEL_CENTRE = 0.5 * (TANGO_MESH.vertices.min(axis=0) + TANGO_MESH.vertices.max
 _MODEL_RADIUS = float(np.linalg.norm(TANGO_MESH.vertices - _MODEL_CENTRE, axis=1).max())
 
 _ARGUMENT_KEYS = ("generator_version", "seed", "scale", "n", "test_fraction", "click_sigma_px")
-
-
-def quat_to_rotmat_np(q: np.ndarray) -> np.ndarray:
-    """NumPy twin of ``jaxpose.geometry.quat_to_rotmat`` (per-image rendering speed)."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def project_np(q: np.ndarray, t: np.ndarray, X: np.ndarray, camera: Camera) -> np.ndarray:
-    """NumPy twin of ``jaxpose.geometry.project`` for the distortion-free synthetic camera."""
-    P = X @ quat_to_rotmat_np(q).T + t
-    return _camera_to_pixels(P, np.asarray(camera.K))
-
-
-def _camera_to_pixels(P: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Camera-frame points (..., 3) to 0-based pixels with an upper-triangular K."""
-    x, y = P[..., 0] / P[..., 2], P[..., 1] / P[..., 2]
-    return np.stack([K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]], axis=-1)
 
 
 def random_quaternion(rng: np.random.Generator) -> np.ndarray:
@@ -277,8 +254,8 @@ def _draw_solar_cells(
     s = np.arange(1, SOLAR_CELLS)[:, None] / SOLAR_CELLS
     starts = np.vstack([c0 + s * (c1 - c0), c0 + s * (c3 - c0)])
     ends = np.vstack([c3 + s * (c2 - c3), c1 + s * (c2 - c1)])
-    a = _fixed_point(_camera_to_pixels(starts, K_sub) - offset)
-    b = _fixed_point(_camera_to_pixels(ends, K_sub) - offset)
+    a = _fixed_point(camera_to_pixels_np(starts, K_sub) - offset)
+    b = _fixed_point(camera_to_pixels_np(ends, K_sub) - offset)
     for p, r in zip(a, b):
         cv2.line(canvas, tuple(p), tuple(r), gap_value, thickness, cv2.LINE_8, _SHIFT)
 
@@ -296,7 +273,7 @@ def render_satellite(
     R = quat_to_rotmat_np(scene.q)
     P = mesh.vertices @ R.T + scene.t
     K = np.asarray(camera.K)
-    uv = _camera_to_pixels(P, K)
+    uv = camera_to_pixels_np(P, K)
     x0, y0 = np.maximum(np.floor(uv.min(axis=0)).astype(int) - 1, 0)
     x1 = min(int(np.ceil(uv[:, 0].max())) + 2, camera.width)
     y1 = min(int(np.ceil(uv[:, 1].max())) + 2, camera.height)
@@ -307,7 +284,7 @@ def render_satellite(
     K_sub[:2] *= k
     K_sub[:2, 2] += (k - 1) / 2  # so that u_sub = k (u + 0.5) - 0.5
     offset = k * np.array([x0, y0], dtype=np.float64)
-    sub_uv = _camera_to_pixels(P, K_sub) - offset
+    sub_uv = camera_to_pixels_np(P, K_sub) - offset
 
     normals_cam = mesh.normals @ R.T
     first_vertex = P[[f[0] for f in mesh.faces]]
@@ -435,7 +412,7 @@ def select_annotation_images(labels: list[dict], camera: Camera, k: int = N_ANNO
     candidates = []
     for i, entry in enumerate(labels):
         q, t = np.array(entry["q_vbs2tango"]), np.array(entry["r_Vo2To_vbs_true"])
-        uv = project_np(q, t, TANGO_LANDMARKS, camera)
+        uv = project_np(q, t, TANGO_LANDMARKS, camera.K)
         if np.all((uv >= lo) & (uv <= hi)):
             candidates.append((float(np.linalg.norm(t)), i))
     if len(candidates) < k:
@@ -588,7 +565,7 @@ def _annotations(train: list[dict], camera: Camera, seed: int, click_sigma_px: f
     annotations = []
     for i in select_annotation_images(train, camera):
         entry = train[i]
-        uv = project_np(np.array(entry["q_vbs2tango"]), np.array(entry["r_Vo2To_vbs_true"]), TANGO_LANDMARKS, camera)
+        uv = project_np(np.array(entry["q_vbs2tango"]), np.array(entry["r_Vo2To_vbs_true"]), TANGO_LANDMARKS, camera.K)
         points = simulate_clicks(uv, camera.width, camera.height, click_sigma_px, rng)
         annotations.append({"filename": entry["filename"], "points": points})
     return {

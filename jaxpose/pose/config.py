@@ -37,9 +37,12 @@ class RefineConfig:
     # Weight each point's loss by its heatmap confidence (not in the paper).
     confidence_weighting: bool = False
     # Levenberg-Marquardt.
-    max_lm_steps: int = 20
-    rtol: float = 1e-10
-    atol: float = 1e-10
+    # The batch runs as long as its slowest image, so each round's LM is bounded; later rounds
+    # continue from the earlier ones. (Tolerances much below 1e-8 are not met: at the
+    # minimum, float64 noise in the loss makes LM reject its steps until max_lm_steps.)
+    max_lm_steps: int = 5
+    rtol: float = 1e-8
+    atol: float = 1e-8
     dtype: Literal["float64", "float32"] = "float64"
     # "implicit": optimistix ImplicitAdjoint (differentiate the optimality condition of
     # the final round); "unrolled": RecursiveCheckpointAdjoint through every LM step.
@@ -65,30 +68,10 @@ class RefineConfig:
             if not getattr(self, key) >= 1:
                 raise JaxposeInputError(f"pose.{key} must be >= 1, got {getattr(self, key)!r}")
 
-
     @classmethod
-    def from_dict(cls, values: dict, where: str = "pose") -> "RefineConfig":
-        """A config from plain (YAML) values; unknown keys and wrong types are errors."""
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - set(fields))
-        if unknown:
-            raise JaxposeInputError(
-                f"{where}: unknown key(s) {unknown}; valid keys: {', '.join(fields)}"
-            )
-        return cls(**{k: _coerce(f"{where}.{k}", v, getattr(cls, k)) for k, v in values.items()})
+    def from_dict(cls, values: dict, where: str = "pose") -> RefineConfig:
+        """A config from plain (YAML) values; unknown keys and wrong types are errors
+        naming the valid keys or the expected type (the shared config loader's rules)."""
+        from jaxpose.config import build_config
 
-
-def _coerce(name: str, value, default):
-    """``value`` as the type of the field's default (YAML gives ints for floats like 5)."""
-    if isinstance(default, bool):
-        ok = isinstance(value, bool)
-    elif isinstance(default, int):
-        ok = isinstance(value, int) and not isinstance(value, bool)
-    elif isinstance(default, float):
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-        value = float(value) if ok else value
-    else:
-        ok = isinstance(value, str)
-    if not ok:
-        raise JaxposeInputError(f"{name} must be a {type(default).__name__}, got {value!r}")
-    return value
+        return build_config(cls, values, where)

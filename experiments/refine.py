@@ -1,0 +1,156 @@
+"""Refine the poses of a whole fold in one call: RANSAC PnP (unless given) then SA-LMPE.
+
+    python -m experiments.refine --input corr.npz --output poses.npz [--config c.yaml] [--set key=value ...]
+
+Input npz: points2d (B, N, 2) 0-based pixels, points3d (N, 3) metres, K (3, 3), optional
+confidence (B, N), optional q_init (B, 4) and t_init (B, 3) (both or neither). Output npz:
+q, t, q_init, t_init, inliers, converged, pose_std. The config file's ``pose:`` section and
+``--set pose.key=value`` (or ``--set key=value``) set RefineConfig. The last stdout line is
+the JSON of the timings in seconds: init_s, compile_s, refine_s (without compilation).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from experiments.cli import run_and_report
+from jaxpose.config import load_config
+from jaxpose.errors import JaxposeInputError
+from jaxpose.io import atomic_write
+from jaxpose.pose.config import RefineConfig
+
+REQUIRED = ("points2d", "points3d", "K")
+OPTIONAL = ("confidence", "q_init", "t_init")
+
+
+def load_refine_config(path: str | None, overrides: list[str]) -> RefineConfig:
+    """The ``pose`` section of the config at ``path`` with the ``--set`` overrides applied;
+    a bare ``key=value`` means ``pose.key=value``."""
+    overrides = [o if "." in o.partition("=")[0] else f"pose.{o}" for o in overrides]
+    return load_config(path, overrides).pose
+
+
+def _array(data, key: str, ndim: int, last: tuple[int, ...]) -> np.ndarray:
+    a = data[key]
+    if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+        raise JaxposeInputError(f"input array {key!r}: expected numbers, got dtype {a.dtype}")
+    if a.ndim != ndim or a.shape[ndim - len(last):] != last:
+        want = ", ".join(["B", "N"][: ndim - len(last)] + [str(d) for d in last])
+        raise JaxposeInputError(f"input array {key!r}: expected shape ({want}), got {a.shape}")
+    return a.astype(np.float64)
+
+
+def load_correspondences(path: str | Path) -> dict:
+    """The checked arrays of a correspondence npz, as float64."""
+    try:
+        data = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise JaxposeInputError(f"{path}: cannot read npz ({e})") from e
+    with data:
+        missing = [k for k in REQUIRED if k not in data.files]
+        if missing:
+            raise JaxposeInputError(f"{path}: missing array(s) {missing}; it has {data.files}")
+        if ("q_init" in data.files) != ("t_init" in data.files):
+            raise JaxposeInputError(f"{path}: give both 'q_init' and 't_init' or neither")
+        out = {
+            "points2d": _array(data, "points2d", 3, (2,)),
+            "points3d": _array(data, "points3d", 2, (3,)),
+            "K": _array(data, "K", 2, (3, 3)),
+        }
+        shapes = {"confidence": (2, ()), "q_init": (2, (4,)), "t_init": (2, (3,))}
+        for key, (ndim, last) in shapes.items():
+            if key in data.files:
+                out[key] = _array(data, key, ndim, last)
+    B, N = out["points2d"].shape[:2]
+    if out["points3d"].shape[0] != N:
+        raise JaxposeInputError(
+            f"{path}: 'points3d' has {out['points3d'].shape[0]} landmarks but 'points2d' has N = {N}"
+        )
+    expect = {"confidence": (B, N), "q_init": (B, 4), "t_init": (B, 3)}
+    for key, shape in expect.items():
+        if key in out and out[key].shape != shape:
+            raise JaxposeInputError(f"{path}: {key!r} must have shape {shape}, got {out[key].shape}")
+    if not np.all(np.isfinite(out["K"])):
+        raise JaxposeInputError(f"{path}: 'K' is not finite: {out['K'].tolist()}")
+    if not np.all(np.isfinite(out["points3d"])):
+        raise JaxposeInputError(f"{path}: 'points3d' has non-finite landmarks (they are shared by every image)")
+    return out
+
+
+def refine_file(input_path: str, output_path: str, config: RefineConfig) -> dict:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # float32 stays available as pose.dtype
+    import jax.numpy as jnp
+
+    from jaxpose.geometry import Camera
+    from jaxpose.pose.ransac import ransac_pnp
+    from jaxpose.pose.salmpe import salmpe_args, salmpe_jit
+
+    corr = load_correspondences(input_path)
+    # The image size plays no part in the refinement; the principal point's double stands in.
+    size = (max(1, round(2 * corr["K"][0, 2])), max(1, round(2 * corr["K"][1, 2])))
+    camera = Camera(K=corr["K"], dist=np.zeros(5), width=size[0], height=size[1])
+    camera.validate(f"{input_path}: 'K'")
+    if config.confidence_gate and "confidence" not in corr:
+        raise JaxposeInputError(f"{input_path}: pose.confidence_gate needs the 'confidence' array")
+
+    t0 = time.perf_counter()
+    if "q_init" in corr:
+        q_init, t_init = corr["q_init"], corr["t_init"]
+    else:
+        init = ransac_pnp(corr["points2d"], corr["points3d"], corr["K"], None, corr.get("confidence"), config)
+        q_init, t_init = init.q, init.t
+    init_s = time.perf_counter() - t0
+
+    args = salmpe_args(
+        jnp.asarray(corr["points2d"]),
+        jnp.asarray(corr["points3d"]),
+        camera,
+        jnp.asarray(q_init),
+        jnp.asarray(t_init),
+        None if "confidence" not in corr else jnp.asarray(corr["confidence"]),
+        config=config,
+    )
+    t0 = time.perf_counter()
+    compiled = salmpe_jit.lower(*args, config=config).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    result = jax.block_until_ready(compiled(*args))
+    refine_s = time.perf_counter() - t0
+
+    out = {
+        "q": np.asarray(result.q, np.float64),
+        "t": np.asarray(result.t, np.float64),
+        "q_init": np.asarray(q_init, np.float64),
+        "t_init": np.asarray(t_init, np.float64),
+        "inliers": np.asarray(result.inliers, bool),
+        "converged": np.asarray(result.converged, bool),
+        "pose_std": np.asarray(result.pose_std, np.float64),
+    }
+    atomic_write(output_path, lambda p: np.savez(p, **out))
+    print(
+        f"refined {len(out['q'])} images: {int(out['converged'].sum())} converged, "
+        f"{float((~out['inliers']).sum(1).mean()):.2f} points removed per image",
+        file=sys.stderr,
+    )
+    return {"init_s": init_s, "compile_s": compile_s, "refine_s": refine_s}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.refine", description=__doc__.split("\n")[0])
+    parser.add_argument("--input", required=True, help="correspondence npz")
+    parser.add_argument("--output", required=True, help="pose npz to write")
+    parser.add_argument("--config", default=None, help="YAML file; its 'pose:' section is read")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="pose setting override")
+    args = parser.parse_args(argv)
+    return run_and_report(lambda: refine_file(args.input, args.output, load_refine_config(args.config, args.set)))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,209 @@
+"""LMPE: Levenberg-Marquardt on the Huber-robustified reprojection error (paper eq. 3-5).
+
+    min_T  sum_i w_i L_delta(||z_i - pi_T(x_i)||),   kept landmarks in front of the camera.
+
+Robust loss. A least-squares solver minimises 0.5 ||e||^2, so each point's 2-vector residual
+r_i is rescaled to e_i = sqrt(rho(s_i) / s_i) r_i with s_i = ||r_i||^2 and rho Ceres'
+HuberLoss(a): rho(s) = s for s <= a^2, 2 a sqrt(s) - a^2 otherwise. Then 0.5 ||e_i||^2 =
+0.5 rho(s_i) = L_a(||r_i||) exactly: the objective, hence its minimiser and its optimality
+condition (which the implicit adjoint differentiates), are Ceres' own. IRLS would need an
+outer loop of re-weighted solves around `optx.least_squares` (and its implicit adjoint
+would differentiate frozen weights, not the Huber minimiser), and the scalar form
+sqrt(2 L(||r||)) is not differentiable at r = 0; the rescaled 2-vector is r itself in the
+quadratic zone and C^1 across ||r|| = a.
+
+Its Gauss-Newton matrix overstates the curvature of the linear zone, so LM converges only
+linearly there. A custom JVP with the true curvature is no way out: autodiff (both adjoints)
+would then differentiate that JVP instead of the loss, and the gradients would be wrong.
+
+Pose parameters: y = (omega, t) with R = exp(omega) R_ref, omega a rotation vector in the
+camera frame about the round's starting rotation R_ref: minimal and far from the rotation
+vector's singularity at |omega| = 2 pi.
+
+Cheirality: a kept landmark at depth <= MIN_DEPTH gets the residual PENALTY_PX in both
+coordinates, more than any pose with all kept landmarks in front costs, so the trust region
+rejects the step and shrinks. Depths are clamped before dividing, so the Jacobian stays finite.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import optimistix as optx
+from jaxtyping import Array, Bool, Float, Int
+
+from jaxpose.geometry import (
+    distort_xy,
+    quat_to_rotmat,
+    rotmat_to_quat,
+    rotvec_to_rotmat,
+)
+from jaxpose.pose.config import RefineConfig
+
+MIN_DEPTH = 1e-6
+PENALTY_PX = 1e6
+
+
+class Problem(NamedTuple):
+    """One image's correspondences. ``weight`` is 0 for excluded points (static shapes)."""
+
+    points2d: Float[Array, "n 2"]
+    points3d: Float[Array, "n 3"]
+    K: Float[Array, "3 3"]
+    dist: Float[Array, 5] | None  # None: no distortion (a static fast path)
+    weight: Float[Array, " n"]
+
+
+class LMPEResult(NamedTuple):
+    q: Float[Array, "*b 4"]
+    t: Float[Array, "*b 3"]
+    converged: Bool[Array, "*b"]
+    num_steps: Int[Array, "*b"]
+
+
+def huber_factor(sq_norm: Float[Array, "*n"], a: Float[Array, ""]) -> Float[Array, "*n"]:
+    """sqrt(rho(s) / s) for Ceres' HuberLoss(a); 1 in the quadratic zone s <= a^2."""
+    outer = sq_norm > a * a
+    u = a / jnp.sqrt(jnp.where(outer, sq_norm, a * a))
+    return jnp.where(outer, jnp.sqrt(u * (2.0 - u)), 1.0)
+
+
+# The residual is written per coordinate, (n,) arrays rather than (n, 2) or (n, 3): its
+# Jacobian, formed at every LM step, is the bulk of the work, and XLA's CPU code for it is
+# several times faster without the tiny minor axes.
+
+
+def huber_rescale(ru: Float[Array, " n"], rv: Float[Array, " n"], a: Float[Array, ""]):
+    """e with ||e||^2 = rho(||r||^2) (HuberLoss(a)), along r; see the module docstring."""
+    f = huber_factor(ru * ru + rv * rv, a)
+    return f * ru, f * rv
+
+
+def _residual_uv(R: Float[Array, "3 3"], t: Float[Array, 3], problem: Problem):
+    """(z - pi_T(x)) as u and v components, and whether each point is in front."""
+    X = problem.points3d
+    x, y, z = (X[:, 0] * R[i, 0] + X[:, 1] * R[i, 1] + X[:, 2] * R[i, 2] + t[i] for i in range(3))
+    front = z > MIN_DEPTH
+    z = jnp.where(front, z, 1.0)
+    xd, yd = x / z, y / z
+    if problem.dist is not None:
+        xd, yd = distort_xy(xd, yd, problem.dist)
+    K = problem.K
+    ru = problem.points2d[:, 0] - (K[0, 0] * xd + K[0, 1] * yd + K[0, 2])
+    rv = problem.points2d[:, 1] - (K[1, 1] * yd + K[1, 2])
+    return ru, rv, front
+
+
+def reprojection(
+    R: Float[Array, "3 3"], t: Float[Array, 3], problem: Problem
+) -> tuple[Float[Array, "n 2"], Bool[Array, " n"]]:
+    """Pixel residuals z_i - pi_T(x_i) and whether each point is in front of the camera."""
+    ru, rv, front = _residual_uv(R, t, problem)
+    return jnp.stack([ru, rv], axis=-1), front
+
+
+def _pose(y: Float[Array, 6], R_ref: Float[Array, "3 3"]):
+    return rotvec_to_rotmat(y[:3]) @ R_ref, y[3:]
+
+
+def robust_residuals(y: Float[Array, 6], args) -> tuple[Float[Array, " n"], Float[Array, " n"]]:
+    problem, R_ref, a = args
+    ru, rv, front = _residual_uv(*_pose(y, R_ref), problem)
+    kept = problem.weight > 0
+    sqrt_w = jnp.sqrt(jnp.where(kept, problem.weight, 1.0))
+    eu, ev = huber_rescale(ru, rv, a)
+    behind = kept & ~front
+    penalty = jnp.asarray(PENALTY_PX, ru.dtype)
+    return tuple(jnp.where(behind, penalty, jnp.where(kept, sqrt_w * e, 0.0)) for e in (eu, ev))
+
+
+def _tolerances(config: RefineConfig, dtype) -> tuple[float, float]:
+    # Tolerances below the dtype's resolution could never be met: float32 would never converge.
+    floor = 10 * float(jnp.finfo(dtype).eps)
+    return max(config.rtol, floor), max(config.atol, floor)
+
+
+def solve_round(
+    R0: Float[Array, "3 3"], t0: Float[Array, 3], problem: Problem, a: Float[Array, ""], config: RefineConfig
+) -> tuple[Float[Array, "3 3"], Float[Array, 3], Bool[Array, ""], Int[Array, ""]]:
+    """One LMPE solve from (R0, t0) with Huber scale ``a``: (R, t, converged, LM steps)."""
+    rtol, atol = _tolerances(config, t0.dtype)
+    # Normal equations + Cholesky: several times faster under vmap on CPU than the default
+    # QR, and J^T J of a pose with the damping added is well conditioned.
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
+    # Unrolled: one checkpoint per (bounded) LM step, so the backward pass recomputes nothing.
+    adjoint = (
+        optx.ImplicitAdjoint()
+        if config.adjoint == "implicit"
+        else optx.RecursiveCheckpointAdjoint(checkpoints=config.max_lm_steps)
+    )
+    y0 = jnp.concatenate([jnp.zeros(3, t0.dtype), t0])
+    sol = optx.least_squares(
+        robust_residuals,
+        solver,
+        y0,
+        args=(problem, R0, a),
+        max_steps=config.max_lm_steps,
+        adjoint=adjoint,
+        throw=False,
+    )
+    R, t = _pose(sol.value, R0)
+    # LM only tests convergence on an accepted step, and from an already converged start
+    # (a later round with the same delta and mask) float noise in the loss rejects every
+    # step: a solve that stayed within tolerance of its start has converged as well.
+    settled = jnp.all(jnp.abs(sol.value - y0) <= atol + rtol * jnp.abs(y0))
+    return R, t, (sol.result == optx.RESULTS.successful) | settled, sol.stats["num_steps"]
+
+
+def huber_scale(delta: Float[Array, ""], config: RefineConfig) -> Float[Array, ""]:
+    """Ceres' HuberLoss parameter for the paper's delta (see RefineConfig.huber_scale)."""
+    return delta * delta if config.huber_scale == "delta_squared" else delta
+
+
+def lmpe(
+    q0: Float[Array, 4],
+    t0: Float[Array, 3],
+    points2d: Float[Array, "n 2"],
+    points3d: Float[Array, "n 3"],
+    K: Float[Array, "3 3"],
+    dist: Float[Array, 5] | None,
+    weight: Float[Array, " n"],
+    delta: Float[Array, ""],
+    config: RefineConfig = RefineConfig(),
+) -> LMPEResult:
+    """One image's LMPE from the SPEED pose (q0, t0); ``weight`` 0 excludes a point.
+
+    Inputs must be finite (SA-LMPE screens them); vmap it for a batch.
+    """
+    problem = Problem(points2d, points3d, K, dist, weight)
+    R, t, ok, steps = solve_round(quat_to_rotmat(q0), t0, problem, huber_scale(delta, config), config)
+    return LMPEResult(rotmat_to_quat(R), t, ok, steps)
+
+
+def pose_std(R: Float[Array, "3 3"], t: Float[Array, 3], problem: Problem) -> Float[Array, 6]:
+    """Standard deviations of the pose from the Gauss-Newton Hessian, sigma^2 (J^T J)^-1.
+
+    Rotation about the camera axes in degrees, then translation in metres; sigma^2 from the
+    raw residuals of the points with weight > 0, over 2 n - 6 degrees of freedom. inf where
+    the pose is not determined (n < 4 or a singular Hessian). Not differentiable.
+    """
+    R, t, problem = jax.lax.stop_gradient((R, t, problem))
+    kept = problem.weight > 0
+
+    def residuals(d):
+        r, _ = reprojection(rotvec_to_rotmat(d[:3]) @ R, t + d[3:], problem)
+        return jnp.where(kept[:, None], r, 0.0)
+
+    d0 = jnp.zeros(6, t.dtype)
+    J = jax.jacfwd(residuals)(d0).reshape(-1, 6)
+    r = residuals(d0)
+    n = jnp.sum(kept)
+    sigma2 = jnp.sum(r * r) / jnp.maximum(2 * n - 6, 1)
+    cov = sigma2 * jnp.linalg.inv(J.T @ J)
+    var = jnp.diagonal(cov)
+    ok = (n >= 4) & jnp.all(jnp.isfinite(var)) & jnp.all(var >= 0)
+    std = jnp.sqrt(jnp.where(ok, var, 1.0)) * jnp.array([180 / jnp.pi] * 3 + [1.0] * 3, t.dtype)
+    return jnp.where(ok, std, jnp.inf)

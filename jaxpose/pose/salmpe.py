@@ -1,0 +1,195 @@
+"""SA-LMPE (paper Algorithm 1): LMPE rounds with a cooling Huber scale and outlier removal.
+
+One jit-compiled function: the rounds are a ``lax.scan`` and the batch a ``vmap``, so a
+whole fold is one call. Each round solves LMPE(H_t, T_t, delta), then keeps the points
+with raw residual r_i(T_{t+1}) <= eps (with the confidence gate: drops a point only if it
+is also below ``gate_confidence``), then cools delta and eps. A removal that would leave
+fewer than 4 points is not made (the pose would no longer be determined).
+
+Degenerate images (fewer than 4 usable points, non-finite inputs, every usable point
+behind the camera at the initial pose) return their initial pose with converged=False.
+They still run, on a well-posed stand-in problem, so that no NaN reaches their outputs or
+the gradients with respect to the landmarks and K that the batch shares.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from jaxpose.errors import JaxposeInputError
+from jaxpose.geometry import (
+    Camera,
+    camera_to_pixels,
+    quat_normalize,
+    quat_to_rotmat,
+    rotmat_to_quat,
+    transform,
+)
+from jaxpose.pose.config import RefineConfig
+from jaxpose.pose.lmpe import (
+    MIN_DEPTH,
+    Problem,
+    huber_scale,
+    pose_std,
+    reprojection,
+    solve_round,
+)
+
+MIN_POINTS = 4
+
+
+class Schedule(NamedTuple):
+    """The cooling schedule as arrays, so that the refinement can be differentiated
+    with respect to it (e.g. ``delta_min``, the final round's Huber scale)."""
+
+    delta0: Float[Array, ""]
+    eps0: Float[Array, ""]
+    delta_min: Float[Array, ""]
+    eps_min: Float[Array, ""]
+    lambda_delta: Float[Array, ""]
+    lambda_eps: Float[Array, ""]
+
+    @classmethod
+    def from_config(cls, config: RefineConfig) -> Schedule:
+        return cls(*(jnp.asarray(getattr(config, f), _dtype(config)) for f in cls._fields))
+
+
+class SALMPEResult(NamedTuple):
+    q: Float[Array, "batch 4"]  # scalar-first body -> camera
+    t: Float[Array, "batch 3"]  # metres
+    inliers: Bool[Array, "batch n"]  # H_tmax
+    converged: Bool[Array, " batch"]  # valid image and the final round's LM converged
+    num_steps: Int[Array, " batch"]  # LM steps over all rounds
+    round_q: Float[Array, "batch rounds 4"]  # T_1 .. T_tmax
+    round_t: Float[Array, "batch rounds 3"]
+    round_inliers: Bool[Array, "batch rounds n"]  # H_1 .. H_tmax
+    pose_std: Float[Array, "batch 6"]  # rotation (deg, camera axes), translation (m); inf if unknown
+
+
+def _dtype(config: RefineConfig):
+    if config.dtype == "float64" and not jax.config.jax_enable_x64:
+        raise JaxposeInputError(
+            "pose.dtype is float64 but JAX runs in float32: set jax.config.update('jax_enable_x64', True) "
+            "or pose.dtype=float32"
+        )
+    return jnp.dtype(config.dtype)
+
+
+def _all_finite(x, axis=-1):
+    return jnp.all(jnp.isfinite(x), axis=axis)
+
+
+def _salmpe_one(points2d, confidence, q0, t0, points3d, K, dist, schedule: Schedule, config: RefineConfig):
+    ok2d, ok3d = _all_finite(points2d), _all_finite(points3d)
+    z = jnp.where(ok2d[:, None], points2d, 0.0)
+    X = jnp.where(ok3d[:, None], points3d, 0.0)
+    conf = jnp.where(jnp.isfinite(confidence), confidence, 0.0)
+
+    init_ok = _all_finite(q0) & _all_finite(t0) & (jnp.sum(jnp.where(jnp.isfinite(q0), q0, 0.0) ** 2) > 0)
+    q_init = jnp.where(init_ok, quat_normalize(jnp.where(init_ok, q0, 1.0)), jnp.array([1.0, 0, 0, 0], q0.dtype))
+    t_init = jnp.where(init_ok, t0, 0.0)
+    R_init = quat_to_rotmat(q_init)
+    kept0 = ok2d & ok3d & jnp.isfinite(confidence) & (transform(R_init, t_init, X)[:, 2] > MIN_DEPTH)
+    valid = init_ok & (jnp.sum(kept0) >= MIN_POINTS)
+
+    # Stand-in for an invalid image: the landmarks seen noiselessly from straight ahead.
+    t_stand = jnp.zeros(3, X.dtype).at[2].set(1.0 + 2.0 * jnp.max(jnp.abs(X)))
+    z_stand = jax.lax.stop_gradient(camera_to_pixels(X + t_stand, K, dist))
+    z = jnp.where(valid, z, z_stand)
+    R_start = jnp.where(valid, R_init, jnp.eye(3, dtype=X.dtype))
+    t_start = jnp.where(valid, t_init, t_stand)
+    kept_start = jnp.where(valid, kept0, ok3d)
+    base_weight = conf if config.confidence_weighting else jnp.ones_like(conf)
+    droppable = conf < config.gate_confidence if config.confidence_gate else jnp.ones_like(kept0)
+
+    def round_(carry, _):
+        R, t, kept, delta, eps = carry
+        problem = Problem(z, X, K, dist, jnp.where(kept, base_weight, 0.0))
+        R, t, ok, steps = solve_round(R, t, problem, huber_scale(delta, config), config)
+        r, _ = reprojection(R, t, problem)
+        dropped = kept & droppable & (jnp.sum(r * r, axis=-1) > eps * eps)
+        kept = jnp.where(jnp.sum(kept & ~dropped) >= MIN_POINTS, kept & ~dropped, kept)
+        delta = jnp.maximum(schedule.delta_min, schedule.lambda_delta * delta)
+        eps = jnp.maximum(schedule.eps_min, schedule.lambda_eps * eps)
+        return (R, t, kept, delta, eps), (R, t, kept, ok, steps)
+
+    init = (R_start, t_start, kept_start, schedule.delta0, schedule.eps0)
+    (R, t, kept, _, _), (Rs, ts, keeps, oks, steps) = jax.lax.scan(round_, init, length=config.t_max)
+
+    q = rotmat_to_quat(R)
+    good = valid & _all_finite(q) & _all_finite(t)
+    std = pose_std(R, t, Problem(z, X, K, dist, kept.astype(X.dtype)))
+    return SALMPEResult(
+        q=jnp.where(good, q, q_init),
+        t=jnp.where(good, t, t_init),
+        inliers=kept & good,
+        converged=good & oks[-1],
+        num_steps=jnp.sum(steps),
+        round_q=jnp.where(good, rotmat_to_quat(Rs), q_init),
+        round_t=jnp.where(good, ts, t_init),
+        round_inliers=keeps & good,
+        pose_std=jnp.where(good, std, jnp.inf),
+    )
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def salmpe_jit(points2d, points3d, K, dist, q0, t0, confidence, schedule, *, config: RefineConfig) -> SALMPEResult:
+    """`salmpe` on the arguments from `salmpe_args`; for ahead-of-time compilation."""
+    cast = functools.partial(jnp.asarray, dtype=_dtype(config))
+    dist = None if dist is None else cast(dist)
+    one = functools.partial(_salmpe_one, schedule=jax.tree.map(cast, schedule), config=config)
+    return jax.vmap(one, in_axes=(0, 0, 0, 0, None, None, None))(
+        cast(points2d), cast(confidence), cast(q0), cast(t0), cast(points3d), cast(K), dist
+    )
+
+
+def salmpe_args(
+    points2d: Float[Array, "batch n 2"],
+    points3d: Float[Array, "n 3"],
+    camera: Camera,
+    q0: Float[Array, "batch 4"],
+    t0: Float[Array, "batch 3"],
+    confidence: Float[Array, "batch n"] | None = None,
+    schedule: Schedule | None = None,
+    *,
+    config: RefineConfig = RefineConfig(),
+) -> tuple:
+    """The positional arguments of `salmpe_jit`. A camera whose distortion is concretely
+    zero takes the distortion-free path (the polynomial and its Jacobian are a large part
+    of an LM step); a traced one (e.g. differentiated) keeps it."""
+    dist = camera.dist
+    if not isinstance(dist, jax.core.Tracer) and not np.any(np.asarray(dist) != 0):
+        dist = None
+    if confidence is None:
+        confidence = jnp.ones(jnp.shape(points2d)[:2], _dtype(config))
+    if schedule is None:
+        schedule = Schedule.from_config(config)
+    return points2d, points3d, camera.K, dist, q0, t0, confidence, schedule
+
+
+def salmpe(
+    points2d: Float[Array, "batch n 2"],
+    points3d: Float[Array, "n 3"],
+    camera: Camera,
+    q0: Float[Array, "batch 4"],
+    t0: Float[Array, "batch 3"],
+    confidence: Float[Array, "batch n"] | None = None,
+    schedule: Schedule | None = None,
+    *,
+    config: RefineConfig = RefineConfig(),
+) -> SALMPEResult:
+    """SA-LMPE of a batch of images sharing the landmarks ``points3d`` and the camera.
+
+    ``points2d`` in 0-based pixels; (q0, t0) the initial SPEED poses; ``confidence`` the
+    heatmap confidences (all 1 if None); ``schedule`` defaults to the config's. Computes in
+    ``config.dtype``, in one jit-compiled call. Differentiable with respect to every float
+    input (``config.adjoint``).
+    """
+    args = salmpe_args(points2d, points3d, camera, q0, t0, confidence, schedule, config=config)
+    return salmpe_jit(*args, config=config)

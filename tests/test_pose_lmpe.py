@@ -1,0 +1,108 @@
+"""LMPE pieces: the Huber rescaling is Ceres' HuberLoss, cheirality and masks in the residual,
+and one LMPE solve recovers an exact pose."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments.bench_refine import SPEED_K, make_fold
+from jaxpose.data.tango import TANGO_LANDMARKS
+from jaxpose.geometry import quat_to_rotmat
+from jaxpose.pose.config import RefineConfig
+from jaxpose.pose.lmpe import PENALTY_PX, Problem, huber_rescale, lmpe, robust_residuals
+
+
+def ceres_huber_rho(s, a):
+    """Ceres HuberLoss(a): rho(s) = s for s <= a^2, else 2 a sqrt(s) - a^2."""
+    return np.where(s <= a * a, s, 2 * a * np.sqrt(s) - a * a)
+
+
+@pytest.mark.parametrize("a", [1.0, 5.0, 25.0])
+def test_huber_rescale_is_ceres_huber_loss(a):
+    r = np.random.default_rng(0).normal(size=(200, 2)) * 3 * a
+    eu, ev = huber_rescale(jnp.asarray(r[:, 0]), jnp.asarray(r[:, 1]), jnp.asarray(a))
+    np.testing.assert_allclose(np.asarray(eu**2 + ev**2), ceres_huber_rho((r**2).sum(1), a), rtol=1e-12)
+    # e is parallel to r
+    np.testing.assert_allclose(np.asarray(eu * r[:, 1] - ev * r[:, 0]), 0, atol=1e-9)
+
+
+@pytest.mark.parametrize("a", [1.0, 5.0])
+def test_huber_rescale_gradient_is_exact(a):
+    """Autodiff of 0.5 ||e||^2 is the gradient of 0.5 rho (what LM and the adjoints use)."""
+
+    def loss(r, a):
+        eu, ev = huber_rescale(r[:, 0], r[:, 1], a)
+        return 0.5 * jnp.sum(eu**2 + ev**2)
+
+    r = jnp.asarray(np.random.default_rng(1).normal(size=(50, 2)) * 3 * a)
+    g_r, g_a = jax.grad(loss, argnums=(0, 1))(r, jnp.asarray(a))
+    s = jnp.sum(r**2, 1, keepdims=True)
+    drho = jnp.where(s <= a * a, 1.0, a / jnp.sqrt(s))  # rho'(s); d(0.5 rho)/dr = rho' r
+    np.testing.assert_allclose(g_r, drho * r, rtol=1e-12)
+    rho = lambda a: 0.5 * jnp.sum(ceres_huber_rho(np.asarray(s), a))
+    h = 1e-6
+    np.testing.assert_allclose(g_a, (rho(a + h) - rho(a - h)) / (2 * h), rtol=1e-6)
+
+
+def _problem(z, weight):
+    return Problem(jnp.asarray(z), jnp.asarray(TANGO_LANDMARKS), jnp.asarray(SPEED_K), None, jnp.asarray(weight))
+
+
+def test_residuals_mask_and_cheirality():
+    fold = make_fold(1, seed=0, outlier_rate=0.0)
+    weight = np.ones(11)
+    weight[3] = 0.0
+    problem = _problem(fold["clean"][0], weight)
+    R = quat_to_rotmat(jnp.asarray(fold["q_gt"][0]))
+    y = jnp.concatenate([jnp.zeros(3), jnp.asarray(fold["t_gt"][0])])
+    eu, ev = robust_residuals(y, (problem, R, 1.0))
+    np.testing.assert_allclose(np.asarray(eu), 0, atol=1e-8)
+    # Move the camera so that the landmarks are behind it: kept ones get the penalty,
+    # the excluded one stays 0, and the Jacobian stays finite.
+    y_behind = y.at[5].set(-1.0)
+    eu, _ = robust_residuals(y_behind, (problem, R, 1.0))
+    assert np.all(np.asarray(eu)[weight > 0] == PENALTY_PX) and float(eu[3]) == 0.0
+    J = jax.jacfwd(lambda y: robust_residuals(y, (problem, R, 1.0)))(y_behind)
+    assert all(np.all(np.isfinite(np.asarray(j))) for j in J)
+
+
+def test_lmpe_noiseless_exact_and_vmappable():
+    fold = make_fold(4, seed=1, outlier_rate=0.0)
+    rng = np.random.default_rng(2)
+    q0 = fold["q_gt"] + 0.02 * rng.normal(size=(4, 4))
+    q0 /= np.linalg.norm(q0, axis=1, keepdims=True)
+    t0 = fold["t_gt"] * 1.03
+    cfg = RefineConfig(max_lm_steps=50)
+    f = jax.jit(
+        jax.vmap(lambda q, t, z: lmpe(q, t, z, jnp.asarray(TANGO_LANDMARKS), jnp.asarray(SPEED_K), None,
+                                      jnp.ones(11), jnp.asarray(5.0), cfg))
+    )
+    res = f(jnp.asarray(q0), jnp.asarray(t0), jnp.asarray(fold["clean"]))
+    assert np.all(np.asarray(res.converged))
+    np.testing.assert_allclose(np.abs(np.sum(np.asarray(res.q) * fold["q_gt"], 1)), 1, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(res.t), fold["t_gt"], rtol=1e-9)
+
+
+@pytest.mark.slow  # ~25-35 s of compilation; run with -m slow
+def test_unrolled_lmpe_gradients_match_finite_differences():
+    """RecursiveCheckpointAdjoint through every LM step, w.r.t. the 2D and 3D landmarks and
+    delta, on one LMPE solve with most residuals in Huber's linear zone."""
+    fold = make_fold(1, seed=12, outlier_rate=0.0, noise_px=1.5)
+    cfg = RefineConfig(max_lm_steps=100, rtol=1e-12, atol=1e-12, adjoint="unrolled")
+    w = jnp.asarray(np.random.default_rng(0).normal(size=7))
+
+    def loss(theta):
+        r = lmpe(jnp.asarray(fold["q_gt"][0]), jnp.asarray(fold["t_gt"][0] * 1.01), theta["z"], theta["X"],
+                 jnp.asarray(SPEED_K), None, jnp.ones(11), theta["delta"], cfg)
+        return jnp.sum(w[:4] * r.q) + jnp.sum(w[4:] * r.t)
+
+    f = jax.jit(jax.value_and_grad(loss))
+    theta = {"z": jnp.asarray(fold["points2d"][0]), "X": jnp.asarray(TANGO_LANDMARKS), "delta": jnp.asarray(1.0)}
+    _, grads = f(theta)
+    rng = np.random.default_rng(1)
+    for name, h in {"z": 1e-3, "X": 1e-5, "delta": 1e-2}.items():
+        v = jnp.asarray(rng.normal(size=np.shape(theta[name])))
+        fd = (f({**theta, name: theta[name] + h * v})[0] - f({**theta, name: theta[name] - h * v})[0]) / (2 * h)
+        assert abs(float(fd)) > 1e-6, name
+        np.testing.assert_allclose(float(jnp.sum(grads[name] * v)), float(fd), rtol=1e-3, err_msg=name)

@@ -1,0 +1,227 @@
+"""SA-LMPE: exactness, noise and outliers against a float64 reference, batching, degenerate
+images, gradients in both adjoint modes, pose uncertainty.
+
+Every batched call uses B = 8 images and one config, so that jit compiles once."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from experiments.bench_refine import SPEED_K, make_fold
+from jaxpose.data.tango import TANGO_LANDMARKS
+from jaxpose.geometry.host import project_np
+from jaxpose.geometry import Camera
+from jaxpose.metrics import rotation_error_rad
+from jaxpose.pose import RefineConfig, Schedule, salmpe, salmpe_jit
+
+B = 8
+CFG = RefineConfig(max_lm_steps=10)
+CAMERA = Camera.speed()
+
+
+def perturbed_init(fold, seed=0, angle_deg=2.0):
+    rng = np.random.default_rng(seed)
+    n = len(fold["q_gt"])
+    axis = rng.normal(size=(n, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    d = Rotation.from_rotvec(np.radians(angle_deg) * axis)
+    q = (d * Rotation.from_quat(fold["q_gt"], scalar_first=True)).as_quat(scalar_first=True)
+    return q, fold["t_gt"] * (1 + 0.02 * rng.normal(size=(n, 1)))
+
+
+def run(points2d, q0, t0, confidence=None, config=CFG):
+    res = salmpe(jnp.asarray(points2d), jnp.asarray(TANGO_LANDMARKS), CAMERA, jnp.asarray(q0), jnp.asarray(t0),
+                 None if confidence is None else jnp.asarray(confidence), config=config)
+    return jax.tree.map(np.asarray, res)
+
+
+def pose_errors(res, fold):
+    """Rotation error (rad, accurate near 0) and relative translation error per image."""
+    rot = np.asarray(rotation_error_rad(jnp.asarray(fold["q_gt"]), jnp.asarray(res.q)))
+    return rot, np.linalg.norm(res.t - fold["t_gt"], axis=1) / np.linalg.norm(fold["t_gt"], axis=1)
+
+
+@pytest.fixture(scope="module")
+def noisy():
+    """Gaussian noise only, small enough that no point exceeds eps_min = 4 px."""
+    fold = make_fold(B, seed=10, outlier_rate=0.0, noise_px=0.3)
+    q0, t0 = perturbed_init(fold)
+    return fold, q0, t0, run(fold["points2d"], q0, t0, fold["confidence"])
+
+
+def test_noiseless_gives_exact_pose(noisy):
+    fold, q0, t0, _ = noisy
+    res = run(fold["clean"], q0, t0, fold["confidence"])
+    rot, rel_t = pose_errors(res, fold)
+    assert rot.max() < 1e-8 and rel_t.max() < 1e-8
+    assert res.converged.all() and res.inliers.all()
+
+
+def _reference_pose(z, kept, q_start, t_start, a):
+    """float64 scipy solve of the same objective sum L_a(||r_i||), written in NumPy."""
+
+    def residuals(x):
+        q = Rotation.from_rotvec(x[:3]).as_quat(scalar_first=True)
+        r = z[kept] - project_np(q, x[3:], TANGO_LANDMARKS[kept], SPEED_K)
+        s = np.sum(r * r, 1, keepdims=True)
+        rho = np.where(s <= a * a, s, 2 * a * np.sqrt(s) - a * a)
+        return (np.sqrt(rho / np.maximum(s, 1e-300)) * r).ravel()
+
+    x0 = np.r_[Rotation.from_quat(q_start, scalar_first=True).as_rotvec(), t_start]
+    x = least_squares(residuals, x0, xtol=1e-15, ftol=1e-15, gtol=1e-15, method="lm").x
+    q = Rotation.from_rotvec(x[:3]).as_quat(scalar_first=True)
+    return q * np.sign(q[0]), x[3:]
+
+
+def test_noise_on_par_with_float64_reference(noisy):
+    fold, _, _, res = noisy
+    assert res.converged.all() and res.inliers.all()
+    for b in range(B):  # the last round fits all points with delta = delta_min
+        q_ref, t_ref = _reference_pose(fold["points2d"][b], res.round_inliers[b, -2], fold["q_gt"][b],
+                                       fold["t_gt"][b], CFG.delta_min)
+        assert float(rotation_error_rad(jnp.asarray(q_ref), jnp.asarray(res.q[b]))) < 1e-6
+        np.testing.assert_allclose(res.t[b], t_ref, rtol=1e-6)
+    rot, rel_t = pose_errors(res, fold)
+    assert np.degrees(rot).max() < 0.5 and rel_t.max() < 0.02  # noise-limited, not failed
+
+
+@pytest.mark.parametrize("offset_px", [40.0, 300.0])
+def test_gross_outliers_are_masked_and_pose_recovers(noisy, offset_px):
+    fold, q0, t0, _ = noisy
+    z = fold["points2d"].copy()
+    bad = np.zeros((B, 11), bool)
+    bad[:, [1, 8]] = True  # a panel corner and an antenna tip
+    z[bad] += offset_px * np.array([0.6, -0.8])
+    res = run(z, q0, t0, fold["confidence"])
+    np.testing.assert_array_equal(res.inliers, ~bad)
+    for b in range(B):  # the pose is the one fitted to the true inliers alone
+        q_ref, t_ref = _reference_pose(z[b], ~bad[b], fold["q_gt"][b], fold["t_gt"][b], CFG.delta_min)
+        assert float(rotation_error_rad(jnp.asarray(q_ref), jnp.asarray(res.q[b]))) < 1e-6
+        np.testing.assert_allclose(res.t[b], t_ref, rtol=1e-6)
+
+
+def test_vmapped_equals_per_image(noisy):
+    fold, q0, t0, res = noisy
+    for b in (2, 5):
+        one = run(fold["points2d"][b : b + 1], q0[b : b + 1], t0[b : b + 1], fold["confidence"][b : b + 1])
+        # A batch of 1 compiles to other kernels, so the LM iterates differ by rounding and
+        # the poses agree to the solver's tolerance (1e-8), not to the last digit.
+        for name in ("q", "t", "pose_std"):
+            np.testing.assert_allclose(getattr(one, name)[0], getattr(res, name)[b], rtol=1e-7, atol=1e-10)
+        np.testing.assert_array_equal(one.inliers[0], res.inliers[b])
+        # Not the LM step count: near the minimum, which rounding-level differences make LM
+        # accept or reject varies with the kernels, not with the pose.
+        assert one.converged[0] == res.converged[b]
+
+
+def test_degenerate_images_are_flagged_and_do_not_affect_the_batch(noisy):
+    fold, q0, t0, res = noisy
+    z, q_init, t_init = fold["points2d"].copy(), q0.copy(), t0.copy()
+    z[0] = np.nan  # no usable point
+    z[1, 3:] = np.nan  # 3 usable points
+    t_init[2] = -t_init[2]  # every landmark behind the camera
+    q_init[3] = np.nan  # NaN initial pose
+    z[4, [0, 5]] = np.nan  # two missing landmarks: still fine
+    out = run(z, q_init, t_init, fold["confidence"])
+    for name, value in out._asdict().items():
+        assert not np.any(np.isnan(value)), name
+    assert not out.converged[:4].any() and out.converged[4:].all()
+    np.testing.assert_allclose(out.q[:3], q_init[:3] * np.sign(q_init[:3, :1]), atol=1e-12)
+    np.testing.assert_allclose(out.t[:3], t_init[:3])
+    np.testing.assert_array_equal(out.q[3], [1.0, 0.0, 0.0, 0.0])
+    assert not out.inliers[:4].any() and np.isinf(out.pose_std[:4]).all()
+    assert not out.inliers[4, [0, 5]].any()
+    for name in ("q", "t", "pose_std", "inliers", "num_steps"):
+        np.testing.assert_array_equal(getattr(out, name)[5:], getattr(res, name)[5:])
+
+
+def test_close_range_keeps_landmarks_in_front():
+    fold = make_fold(B, seed=11, outlier_rate=0.1, range_m=(1.0, 1.3))
+    q0, t0 = perturbed_init(fold, angle_deg=5.0)
+    res = run(fold["points2d"], q0, t0, fold["confidence"])
+    R = Rotation.from_quat(res.q, scalar_first=True).as_matrix()
+    depth = np.einsum("bij,nj->bni", R, TANGO_LANDMARKS)[..., 2] + res.t[:, None, 2]
+    assert np.all(depth[res.inliers] > 0) and res.converged.mean() >= 0.5
+
+
+def test_pose_std_grows_with_noise(noisy):
+    fold, q0, t0, res = noisy
+    z4 = fold["clean"] + 4 * (fold["points2d"] - fold["clean"])
+    res4 = run(z4, q0, t0, fold["confidence"])
+    assert np.all(np.isfinite(res.pose_std)) and np.all(res.pose_std > 0)
+    ratio = np.median(res4.pose_std / res.pose_std, axis=0)
+    assert np.all((ratio > 2.5) & (ratio < 6))
+    # the rotation std (deg) is of the order of the actual rotation error
+    rot, _ = pose_errors(res, fold)
+    assert 0.1 < np.degrees(rot).mean() / np.linalg.norm(res.pose_std[:, :3], axis=1).mean() < 10
+
+
+# --- gradients ------------------------------------------------------------------------
+
+GRAD_B = 2
+
+
+@pytest.fixture(scope="module")
+def grad_problem():
+    # Most residuals beyond delta_min = 1 px (the linear zone), none near eps_min = 4 px.
+    fold = make_fold(GRAD_B, seed=12, outlier_rate=0.0, noise_px=0.6, range_m=(4.0, 8.0))
+    q0, t0 = perturbed_init(fold)
+    rng = np.random.default_rng(3)
+    weights = (jnp.asarray(rng.normal(size=(GRAD_B, 4))), jnp.asarray(rng.normal(size=(GRAD_B, 3))))
+    theta = {
+        "points2d": jnp.asarray(fold["points2d"]),
+        "points3d": jnp.asarray(TANGO_LANDMARKS),
+        "K": jnp.asarray(SPEED_K),
+        "delta0": jnp.asarray(5.0),
+    }
+    return fold, q0, t0, weights, theta
+
+
+_VALUE_AND_GRAD = {}
+
+
+def value_and_grad(mode, grad_problem):
+    if mode not in _VALUE_AND_GRAD:
+        _, q0, t0, (wq, wt), _ = grad_problem
+        cfg = dataclasses.replace(CFG, adjoint=mode, t_max=4, max_lm_steps=40, rtol=1e-12, atol=1e-12)
+        schedule = Schedule.from_config(cfg)
+
+        def loss(theta):
+            sched = schedule._replace(delta0=theta["delta0"])  # final delta = delta0 0.7^3
+            conf = jnp.ones((GRAD_B, 11))
+            res = salmpe_jit(theta["points2d"], theta["points3d"], theta["K"], None, jnp.asarray(q0),
+                             jnp.asarray(t0), conf, sched, config=cfg)
+            return jnp.sum(wq * res.q) + jnp.sum(wt * res.t)
+
+        _VALUE_AND_GRAD[mode] = jax.jit(jax.value_and_grad(loss))
+    return _VALUE_AND_GRAD[mode]
+
+
+# The unrolled mode's compilation takes 25-70 s here: it and test_pose_lmpe's unrolled LMPE
+# gradient check are marked slow (pytest -m slow).
+@pytest.mark.parametrize("mode", ["implicit", pytest.param("unrolled", marks=pytest.mark.slow)])
+def test_gradients_match_finite_differences(grad_problem, mode):
+    theta = grad_problem[-1]
+    f = value_and_grad(mode, grad_problem)
+    _, grads = f(theta)
+    rng = np.random.default_rng(4)
+    # The solves stop at ~1e-10 relative (float64 loss noise), so each step is large enough
+    # for that noise to stay far below the difference quotient, and small enough for its
+    # truncation error (checked: 2e-8 relative for delta0 at 1e-2).
+    steps = {"points2d": 1e-2, "points3d": 1e-4, "K": 1e-1, "delta0": 1e-2}
+    for name, h in steps.items():
+        v = rng.normal(size=np.shape(theta[name]))
+        if name == "K":  # fx, fy, cx, cy only
+            v = v * np.array([[1, 0, 1], [0, 1, 1], [0, 0, 0]])
+        v = jnp.asarray(v)
+        plus, _ = f({**theta, name: theta[name] + h * v})
+        minus, _ = f({**theta, name: theta[name] - h * v})
+        fd = float((plus - minus) / (2 * h))
+        analytic = float(jnp.sum(grads[name] * v))
+        assert abs(fd) > 1e-6, name  # the direction matters
+        np.testing.assert_allclose(analytic, fd, rtol=1e-3, err_msg=name)

@@ -1,0 +1,102 @@
+"""experiments.refine (round trip, config, bad input) and experiments.bench_refine on a tiny set."""
+
+import json
+
+import numpy as np
+import pytest
+
+from experiments import bench_refine, refine
+from experiments.bench_refine import make_fold
+
+
+@pytest.fixture(scope="module")
+def corr(tmp_path_factory):
+    fold = make_fold(8, seed=20)
+    path = tmp_path_factory.mktemp("refine") / "corr.npz"
+    np.savez(path, points2d=fold["points2d"], points3d=fold["points3d"], K=fold["K"], confidence=fold["confidence"])
+    return path, fold
+
+
+def test_round_trip(corr, tmp_path, capsys):
+    path, fold = corr
+    config = tmp_path / "c.yaml"
+    config.write_text("data:\n  root: elsewhere\npose:\n  max_lm_steps: 8\n  confidence_gate: true\n")
+    out = tmp_path / "out" / "poses.npz"
+    rc = refine.main(["--input", str(path), "--output", str(out), "--config", str(config), "--set", "t_max=6",
+                      "--set", "pose.delta0=4"])
+    assert rc == 0
+    timings = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(timings) == {"init_s", "compile_s", "refine_s"} and all(v >= 0 for v in timings.values())
+    with np.load(out) as res:
+        assert {k: res[k].shape for k in res.files} == {
+            "q": (8, 4), "t": (8, 3), "q_init": (8, 4), "t_init": (8, 3), "inliers": (8, 11),
+            "converged": (8,), "pose_std": (8, 6),
+        }
+        assert res["inliers"].dtype == bool and res["converged"].dtype == bool
+        rot = 2 * np.arccos(np.clip(np.abs(np.sum(res["q"] * fold["q_gt"], 1)), 0, 1))
+        assert np.degrees(rot).max() < 3.0
+        q_init, t_init = res["q_init"], res["t_init"]
+    assert not list(out.parent.glob(".*tmp*"))  # written atomically, nothing left behind
+    # Given initial poses, RANSAC does not run: the initial poses come back unchanged.
+    path2 = tmp_path / "with_init.npz"
+    with np.load(path) as d:
+        np.savez(path2, **dict(d), q_init=q_init, t_init=t_init)
+    assert refine.main(["--input", str(path2), "--output", str(tmp_path / "p2.npz"), "--set", "max_lm_steps=8"]) == 0
+    with np.load(tmp_path / "p2.npz") as res2:
+        np.testing.assert_array_equal(res2["q_init"], q_init)
+
+
+def _bad(path, tmp_path, **changes):
+    with np.load(path) as d:
+        arrays = dict(d)
+    for k, v in changes.items():
+        if v is None:
+            del arrays[k]
+        else:
+            arrays[k] = v
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **arrays)
+    return bad
+
+
+@pytest.mark.parametrize(
+    "changes, named",
+    [
+        ({"K": None}, "K"),
+        ({"points3d": np.zeros((10, 3))}, "points3d"),
+        ({"K": np.full((3, 3), np.nan)}, "K"),
+        ({"points2d": np.zeros((8, 11, 3))}, "points2d"),
+        ({"points2d": np.full((8, 11, 2), "x")}, "points2d"),
+        ({"confidence": np.ones((8, 10))}, "confidence"),
+        ({"q_init": np.zeros((8, 4))}, "t_init"),
+    ],
+)
+def test_bad_input_names_the_array(corr, tmp_path, capsys, changes, named):
+    bad = _bad(corr[0], tmp_path, **changes)
+    assert refine.main(["--input", str(bad), "--output", str(tmp_path / "o.npz")]) == 2
+    err = capsys.readouterr().err
+    assert named in err and not (tmp_path / "o.npz").exists()
+
+
+def test_unknown_setting_names_valid_keys(corr, tmp_path, capsys):
+    assert refine.main(["--input", str(corr[0]), "--output", str(tmp_path / "o.npz"), "--set", "deltaa=3"]) == 2
+    err = capsys.readouterr().err
+    assert "deltaa" in err and "delta0" in err
+
+
+def test_bench_jax_path(capsys):
+    """The benchmark's JAX, OpenCV and scipy paths on a tiny set (no bench extra needed)."""
+    assert bench_refine.main(["--n", "8", "--repeats", "1", "--steps-sweep", "", "--n-slow", "4",
+                              "--skip-ceres", "--max-lm-steps", "8"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    by_method = {r["method"].split(" (")[0]: r for r in summary["rows"]}
+    assert by_method["jaxpose SA-LMPE"]["S"] < by_method["RANSAC PnP"]["S"]
+
+
+def test_bench_ceres_check(capsys):
+    pytest.importorskip("pycolmap")
+    pytest.importorskip("pyceres")
+    assert bench_refine.main(["--n", "8", "--repeats", "1", "--steps-sweep", "", "--n-slow", "4",
+                              "--check-n", "8", "--max-lm-steps", "8"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["check"]["pass_1e-6"] and summary["check"]["inlier_masks_differ"] == 0
