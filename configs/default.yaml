@@ -1,4 +1,5 @@
-# The defaults of jaxpose.config.Config, written out: the synthetic SPEED-format set.
+# Every default of jaxpose.config.Config, written out (the paper's settings; the
+# synthetic set as data). configs/quick.yaml is the CPU default of the experiments.
 data:
   root: data/synthetic
   scale: 1.0
@@ -14,7 +15,98 @@ landmarks:
   min_views: 2
   min_ray_angle_deg: 1.0
   max_steps: 200
-pose:  # RANSAC PnP initialisation and SA-LMPE (paper §3.4, the authors' settings)
+model:
+  width: 32
+  stage1_planes: 64
+  stage1_blocks: 4
+  stage_modules:
+  - 1
+  - 4
+  - 3
+  stage_blocks:
+  - 4
+  - 4
+  - 4
+  head: full
+  head_channels: 32
+  dtype: float32
+heatmaps:
+  input_size: 768
+  margin: 1.25
+  sigma: 2.0
+  decoder: argmax_quarter
+  beta: 1.0
+  radius: 6
+  dark_blur_sigma: 2.0
+detector:
+  model:
+    width: 18
+    stage1_planes: 64
+    stage1_blocks: 4
+    stage_modules:
+    - 1
+    - 4
+    - 3
+    stage_blocks:
+    - 4
+    - 4
+    - 4
+    head: quarter
+    head_channels: 32
+    dtype: float32
+  train:
+    seed: 0
+    fold: 1
+    epochs: 60
+    batch_size: 16
+    lr: 0.001
+    lr_step_epochs:
+    - 120
+    - 170
+    lr_factor: 0.1
+    augment:
+      scale_sigma: 0.25
+      scale_max: 0.25
+      rotation_sigma_deg: 30.0
+      rotation_max_deg: 60.0
+      rotation_prob: 0.6
+      box_shift_sigma: 0.05
+      brightness: 0.2
+      contrast: 0.2
+    checkpoint_every: 1000
+    keep_checkpoints: 2
+    workers: 4
+    prefetch: 4
+    log_every: 20
+  input_size: 512
+  sigma: 2.0
+  size_weight: 0.02
+  radius: 6
+train:
+  seed: 0
+  fold: 1
+  epochs: 180
+  batch_size: 32
+  lr: 0.001
+  lr_step_epochs:
+  - 120
+  - 170
+  lr_factor: 0.1
+  augment:
+    scale_sigma: 0.25
+    scale_max: 0.25
+    rotation_sigma_deg: 30.0
+    rotation_max_deg: 60.0
+    rotation_prob: 0.6
+    box_shift_sigma: 0.05
+    brightness: 0.2
+    contrast: 0.2
+  checkpoint_every: 1000
+  keep_checkpoints: 2
+  workers: 4
+  prefetch: 4
+  log_every: 20
+pose:
   conf_threshold: 0.23
   ransac_reproj_px: 3.0
   ransac_iterations: 1000

@@ -19,6 +19,7 @@ import yaml
 
 from jaxpose.errors import JaxposeInputError
 from jaxpose.pose.config import RefineConfig
+from jaxpose.train.config import DetectorConfig, HeatmapConfig, ModelConfig, TrainConfig
 
 T = TypeVar("T")
 
@@ -55,9 +56,16 @@ class LandmarksConfig:
 
 @dataclasses.dataclass(frozen=True)
 class Config:
+    """Every setting of the pipeline, a section per stage. The defaults are the paper's
+    (``configs/speed_hrnet_w32.yaml``); ``configs/quick.yaml`` is the CPU default."""
+
     data: DataConfig = DataConfig()
     synthetic: SyntheticConfig = SyntheticConfig()
     landmarks: LandmarksConfig = LandmarksConfig()
+    model: ModelConfig = ModelConfig()
+    heatmaps: HeatmapConfig = HeatmapConfig()
+    detector: DetectorConfig = DetectorConfig()
+    train: TrainConfig = TrainConfig()
     pose: RefineConfig = RefineConfig()
 
 

@@ -1,0 +1,40 @@
+"""Train the single-object detector on one fold; score IoU on the held-out fold.
+
+    python -m experiments.train_detector --config configs/quick.yaml --out runs/quick/detector
+
+Writes ``eval.json`` (mean / median IoU against the relaxed ground-truth boxes) and
+``heldout_boxes.json`` ({filename: [x0, y0, x1, y1]}) for ``train_landmarks --boxes``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from experiments.train_landmarks import finish, parser, run_config, setup
+from jaxpose.io import atomic_write_json
+from jaxpose.train.loop import train
+from jaxpose.train.tasks import box_scores, detector_task, predict_all
+
+SECTIONS = ("data", "landmarks", "detector")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parser("python -m experiments.train_detector", "Train the single-object detector on one fold.").parse_args(argv)
+    cfg, ds, _, truth, train_idx, held = setup(args)
+    out = Path(args.out)
+    task = detector_task(ds, cfg, truth)
+    t0 = time.perf_counter()
+    run = cfg.detector.train
+    state = train(
+        task, run, train_idx, out, config=run_config(cfg, SECTIONS), resume=args.resume, progress=not args.no_progress
+    )
+    report = {"fold": run.fold, "train_images": len(train_idx), "train_seconds": time.perf_counter() - t0}
+    boxes, _, _ = predict_all(task, cfg, state.variables, held, run.batch_size, run.workers)
+    atomic_write_json(out / "heldout_boxes.json", {ds.filenames[i]: [float(v) for v in b] for i, b in zip(held, boxes)})
+    report["boxes"] = box_scores(truth, held, boxes)
+    return finish(out, report)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,62 @@
+"""Single-object localiser: SPEED shows exactly one satellite per image, so instead of a
+region-proposal detector an HRNet predicts, on the downscaled full image, a centre heatmap
+(channel 0, decoded by windowed soft-argmax) and the box's log width and height relative to
+the input window (channels 1-2, read at the centre).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from jaxpose.heatmaps import gaussian_heatmaps, heatmap_mse, heatmap_to_input, input_to_heatmap, soft_argmax
+
+N_OUTPUTS = 3  # centre heatmap, log w, log h
+
+
+def _sample(maps: Float[Array, "b h w c"], xy: Float[Array, "b 2"]) -> Float[Array, "b c"]:
+    """Bilinear value of each map at its image's point (heatmap pixels)."""
+
+    def one(m, p):
+        coords = [jnp.full((1,), p[1]), jnp.full((1,), p[0])]
+        return jax.vmap(lambda ch: jax.scipy.ndimage.map_coordinates(ch, coords, order=1, mode="nearest")[0])(
+            jnp.moveaxis(m, -1, 0)
+        )
+
+    return jax.vmap(one)(maps, xy)
+
+
+def box_centre_size(boxes: Float[Array, "b 4"]) -> tuple[Float[Array, "b 2"], Float[Array, "b 2"]]:
+    return 0.5 * (boxes[:, :2] + boxes[:, 2:]), boxes[:, 2:] - boxes[:, :2]
+
+
+def detector_loss(
+    out: Float[Array, "b h w 3"],
+    boxes: Float[Array, "b 4"],
+    input_size: int,
+    sigma: float,
+    size_weight: float,
+    weight: Float[Array, "b"],
+) -> Float[Array, ""]:
+    """Centre-heatmap MSE + ``size_weight`` x L1 of the log size read at the true centre.
+
+    ``boxes`` are in input-window pixels; ``weight`` 0 drops an image (an unreadable one)."""
+    stride = input_size / out.shape[2]
+    centre, size = box_centre_size(boxes)
+    centre_hm = input_to_heatmap(centre, stride)
+    target = gaussian_heatmaps(centre_hm[:, None], out.shape[1], out.shape[2], sigma)
+    log_size = jnp.log(jnp.maximum(size, 1.0) / input_size)
+    size_err = jnp.abs(_sample(out[..., 1:], centre_hm) - log_size).mean(axis=-1)
+    return heatmap_mse(out[..., :1], target, weight[:, None]) + size_weight * jnp.mean(weight * size_err)
+
+
+def decode_boxes(
+    out: Float[Array, "b h w 3"], input_size: int, radius: int
+) -> tuple[Float[Array, "b 4"], Float[Array, "b"]]:
+    """Boxes in input-window pixels and their confidence (the centre heatmap's peak)."""
+    stride = input_size / out.shape[2]
+    centre_hm = soft_argmax(out[..., :1], radius=radius)[:, 0]
+    size = jnp.exp(_sample(out[..., 1:], centre_hm)) * input_size
+    centre = heatmap_to_input(centre_hm, stride)
+    return jnp.concatenate([centre - size / 2, centre + size / 2], axis=-1), out[..., 0].max(axis=(1, 2))

@@ -1,0 +1,209 @@
+"""HRNet (pose-hrnet, Sun et al. 2019) in flax.linen, with the official topology.
+
+Stem of two stride-2 3x3 convs; stage 1 of bottlenecks; stages 2-4 with 2/3/4 parallel
+branches (channels width * 2**i) of basic blocks, joined by transition and fuse layers; the
+last module returns only the highest-resolution branch; a 1x1 conv (with bias) gives one
+heatmap per landmark at 1/4 of the input resolution. ``head="full"`` adds the paper's
+full-resolution head (1x1 conv + ReLU, then two stride-2 transposed convs).
+
+Where flax defaults differ from PyTorch the PyTorch choice is made explicitly: symmetric
+padding (k // 2 each side, so stride-2 convs sample the same pixels as PyTorch's, unlike
+"SAME"), no bias on convs followed by BN, BN momentum 0.9 (PyTorch's 0.1 in its convention)
+and epsilon 1e-5. Images are NHWC.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+BN_MOMENTUM = 0.9
+BN_EPSILON = 1e-5
+BOTTLENECK_EXPANSION = 4
+# Input sides must divide by this: the lowest branch is at 1/32 and upsampling is exact.
+INPUT_MULTIPLE = 32
+
+
+def _pad(kernel: int) -> tuple[tuple[int, int], tuple[int, int]]:
+    p = kernel // 2
+    return ((p, p), (p, p))
+
+
+class ConvBN(nn.Module):
+    """Conv (no bias) + BatchNorm (+ ReLU)."""
+
+    features: int
+    kernel: int = 3
+    stride: int = 1
+    relu: bool = True
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: Float[Array, "b h w c"], train: bool) -> Float[Array, "b h2 w2 f"]:
+        x = nn.Conv(
+            self.features,
+            (self.kernel, self.kernel),
+            (self.stride, self.stride),
+            padding=_pad(self.kernel),
+            use_bias=False,
+            dtype=self.dtype,
+        )(x)
+        x = nn.BatchNorm(
+            use_running_average=not train, momentum=BN_MOMENTUM, epsilon=BN_EPSILON, dtype=self.dtype
+        )(x)
+        return nn.relu(x) if self.relu else x
+
+
+class BasicBlock(nn.Module):
+    features: int
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, train: bool):
+        y = ConvBN(self.features, dtype=self.dtype)(x, train)
+        y = ConvBN(self.features, relu=False, dtype=self.dtype)(y, train)
+        if x.shape[-1] != self.features:
+            x = ConvBN(self.features, kernel=1, relu=False, dtype=self.dtype)(x, train)
+        return nn.relu(x + y)
+
+
+class Bottleneck(nn.Module):
+    planes: int
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, train: bool):
+        out = self.planes * BOTTLENECK_EXPANSION
+        y = ConvBN(self.planes, kernel=1, dtype=self.dtype)(x, train)
+        y = ConvBN(self.planes, dtype=self.dtype)(y, train)
+        y = ConvBN(out, kernel=1, relu=False, dtype=self.dtype)(y, train)
+        if x.shape[-1] != out:
+            x = ConvBN(out, kernel=1, relu=False, dtype=self.dtype)(x, train)
+        return nn.relu(x + y)
+
+
+def upsample_nearest(x: Float[Array, "b h w c"], factor: int) -> Float[Array, "b hf wf c"]:
+    return jnp.repeat(jnp.repeat(x, factor, axis=1), factor, axis=2)
+
+
+class HRModule(nn.Module):
+    """Parallel branches of basic blocks, then every output branch sums all inputs."""
+
+    channels: Sequence[int]
+    blocks: int
+    multi_scale_output: bool = True
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, xs: list, train: bool) -> list:
+        xs = list(xs)
+        for i, c in enumerate(self.channels):
+            for _ in range(self.blocks):
+                xs[i] = BasicBlock(c, dtype=self.dtype)(xs[i], train)
+        if len(xs) == 1:
+            return xs
+        n_out = len(xs) if self.multi_scale_output else 1
+        return [nn.relu(sum(self._fused(xs, i, j, train) for j in range(len(xs)))) for i in range(n_out)]
+
+    def _fused(self, xs: list, i: int, j: int, train: bool):
+        """Branch j brought to branch i's resolution and channels."""
+        x, c = xs[j], self.channels
+        if j > i:  # lower resolution: 1x1 conv, then nearest upsampling
+            x = ConvBN(c[i], kernel=1, relu=False, dtype=self.dtype)(x, train)
+            return upsample_nearest(x, 2 ** (j - i))
+        for k in range(i - j):  # higher resolution: chain of stride-2 3x3 convs
+            last = k == i - j - 1
+            x = ConvBN(c[i] if last else c[j], stride=2, relu=not last, dtype=self.dtype)(x, train)
+        return x
+
+
+class HRNet(nn.Module):
+    """Landmark heatmaps (b, h, w, n_out): h, w = input / 4, or the input size with the full head."""
+
+    n_out: int
+    width: int = 32
+    stage1_planes: int = 64
+    stage1_blocks: int = 4
+    stage_modules: Sequence[int] = (1, 4, 3)  # stages 2, 3, 4
+    stage_blocks: Sequence[int] = (4, 4, 4)
+    head: Literal["quarter", "full"] = "quarter"
+    head_channels: int = 32  # features of the full-resolution head
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: Float[Array, "b h w c"], train: bool = False) -> Float[Array, "b ho wo k"]:
+        if x.shape[1] % INPUT_MULTIPLE or x.shape[2] % INPUT_MULTIPLE:
+            raise ValueError(f"HRNet input {x.shape[1]}x{x.shape[2]} must be a multiple of {INPUT_MULTIPLE}")
+        x = x.astype(self.dtype)
+        x = ConvBN(64, stride=2, dtype=self.dtype)(x, train)
+        x = ConvBN(64, stride=2, dtype=self.dtype)(x, train)
+        for _ in range(self.stage1_blocks):
+            x = Bottleneck(self.stage1_planes, dtype=self.dtype)(x, train)
+        xs = [x]
+        n_stages = len(self.stage_modules)
+        for s, (modules, blocks) in enumerate(zip(self.stage_modules, self.stage_blocks)):
+            channels = [self.width * 2**i for i in range(s + 2)]
+            xs = self._transition(xs, channels, train)
+            for m in range(modules):
+                last = s == n_stages - 1 and m == modules - 1
+                xs = HRModule(channels, blocks, multi_scale_output=not last, dtype=self.dtype)(xs, train)
+        y = xs[0]
+        if self.head == "full":
+            y = nn.relu(nn.Conv(self.head_channels, (1, 1), dtype=self.dtype)(y))
+            y = nn.relu(self._up2(self.head_channels, y))
+            y = self._up2(self.n_out, y)
+        else:
+            y = nn.Conv(self.n_out, (1, 1), dtype=self.dtype)(y)
+        return y.astype(jnp.float32)
+
+    def _transition(self, xs: list, channels: list[int], train: bool) -> list:
+        """Existing branches keep (or adapt) their channels; a new branch is a stride-2 conv of the last."""
+        out = []
+        for i, c in enumerate(channels):
+            if i < len(xs):
+                same = xs[i].shape[-1] == c
+                out.append(xs[i] if same else ConvBN(c, dtype=self.dtype)(xs[i], train))
+            else:
+                out.append(ConvBN(c, stride=2, dtype=self.dtype)(xs[-1], train))
+        return out
+
+    def _up2(self, features: int, x):
+        # Kernel 4, stride 2, PyTorch padding 1 == lax padding k - 1 - p = 2: exactly doubles h and w.
+        return nn.ConvTranspose(features, (4, 4), (2, 2), padding=((2, 2), (2, 2)), dtype=self.dtype)(x)
+
+
+def hrnet_small(n_out: int, width: int = 8, **kwargs) -> HRNet:
+    """A narrow, shallow HRNet for CPU runs and tests: one module of one block per stage."""
+    defaults = dict(stage1_planes=16, stage1_blocks=1, stage_modules=(1, 1, 1), stage_blocks=(1, 1, 1))
+    return HRNet(n_out=n_out, width=width, **{**defaults, **kwargs})
+
+
+# Official pose-hrnet init_weights: conv and transposed-conv kernels N(0, 0.001), biases 0, BN 1/0.
+KERNEL_INIT_STD = 1e-3
+
+
+def init_variables(model: nn.Module, input_shape: tuple[int, ...], seed: int) -> dict:
+    """Variables of ``model`` with the official initialisation, drawn in NumPy from ``seed``.
+
+    Only the shapes are traced (``eval_shape``): compiling flax's ``init`` for HRNet takes
+    tens of seconds on a CPU, drawing the values takes milliseconds.
+    """
+    shapes = jax.eval_shape(model.init, jax.random.key(0), jnp.zeros(input_shape, jnp.float32))
+    rng = np.random.default_rng(seed)
+
+    def draw(path, leaf):
+        name = path[-1].key
+        if name == "kernel":
+            value = rng.normal(0.0, KERNEL_INIT_STD, leaf.shape)
+        elif name in ("scale", "var"):
+            value = np.ones(leaf.shape)
+        else:  # bias, BN offset and running mean
+            value = np.zeros(leaf.shape)
+        return jnp.asarray(value, leaf.dtype)
+
+    return jax.tree_util.tree_map_with_path(draw, shapes)

@@ -1,0 +1,1 @@
+"""Training: config, state, loader, loop, checkpoints, data parallelism, fold ensembles."""

@@ -1,0 +1,76 @@
+"""Settings of the models, heatmaps, detector and training (sections ``model``,
+``heatmaps``, ``detector``, ``train``). Defaults are the paper's (W32, 768x768, 180 epochs)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    width: int = 32  # channels of the highest-resolution branch (18, 32, 48 official)
+    stage1_planes: int = 64
+    stage1_blocks: int = 4
+    stage_modules: tuple[int, ...] = (1, 4, 3)  # modules of stages 2, 3, 4
+    stage_blocks: tuple[int, ...] = (4, 4, 4)  # basic blocks per branch in those stages
+    head: Literal["quarter", "full"] = "full"  # full: the paper's input-resolution heatmaps
+    head_channels: int = 32
+    dtype: Literal["float32", "bfloat16"] = "float32"
+
+
+@dataclasses.dataclass(frozen=True)
+class HeatmapConfig:
+    input_size: int = 768  # square crop fed to the landmark net
+    margin: float = 1.25  # crop side / larger side of the box
+    sigma: float = 2.0  # target Gaussian, heatmap pixels (authors' code 2, paper text 1)
+    decoder: Literal["soft_argmax", "soft_argmax_window", "argmax_quarter", "dark"] = "argmax_quarter"
+    beta: float = 1.0  # soft-argmax sharpening power (>= 1)
+    radius: int = 6  # soft-argmax window, heatmap pixels
+    dark_blur_sigma: float = 2.0  # DARK's smoothing (0: none)
+
+
+@dataclasses.dataclass(frozen=True)
+class AugmentConfig:
+    scale_sigma: float = 0.25
+    scale_max: float = 0.25  # scale clipped to 1 -+ this
+    rotation_sigma_deg: float = 30.0
+    rotation_max_deg: float = 60.0
+    rotation_prob: float = 0.6
+    box_shift_sigma: float = 0.05  # box centre jitter, fraction of the box side
+    brightness: float = 0.2  # added, image range [0, 1]
+    contrast: float = 0.2  # factor 1 -+ this about the mean
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    seed: int = 0
+    fold: int = 1  # held out, 1..data.n_folds
+    epochs: int = 180
+    batch_size: int = 32  # global, over all devices and hosts
+    lr: float = 1e-3
+    lr_step_epochs: tuple[int, ...] = (120, 170)
+    lr_factor: float = 0.1
+    augment: AugmentConfig = AugmentConfig()
+    checkpoint_every: int = 1000  # steps
+    keep_checkpoints: int = 2
+    workers: int = 4  # loader threads
+    prefetch: int = 4  # batches in flight
+    log_every: int = 20  # steps between JSONL records
+
+
+@dataclasses.dataclass(frozen=True)
+class DetectorConfig:
+    model: ModelConfig = ModelConfig(width=18, head="quarter")
+    train: TrainConfig = TrainConfig(epochs=60, batch_size=16)
+    input_size: int = 512  # the full image, letterboxed into this square
+    sigma: float = 2.0  # centre heatmap, heatmap pixels
+    # The centre term is a per-pixel mean (~1e-2 for an empty map); a larger size weight lets
+    # the size loss drown it and the centre is not learned.
+    size_weight: float = 0.02
+    radius: int = 6  # centre soft-argmax window, heatmap pixels (3 sigma)
+
+
+# Changing these between a run and its resume does not change the result.
+RUNTIME_FIELDS = ("checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every")

@@ -1,0 +1,22 @@
+"""Fold ensembles (paper §4.2): the fold models' heatmaps averaged, one vmapped call."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+
+def stack_variables(variables: Sequence[dict]) -> dict:
+    """Per-fold variables -> one tree with a leading model axis."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *variables)
+
+
+def ensemble_heatmaps(
+    model: nn.Module, stacked: dict, images: Float[Array, "b h w c"]
+) -> Float[Array, "b ho wo k"]:
+    per_model = jax.vmap(lambda v: model.apply(v, images, train=False))(stacked)
+    return per_model.mean(axis=0)

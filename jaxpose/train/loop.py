@@ -1,0 +1,178 @@
+"""The training loop: jit-compiled data-parallel step, checkpoints, metrics, progress.
+
+Randomness: the weights are drawn from ``train.seed``; the loader's crops from
+(seed, step, index); the on-device colour jitter from ``fold_in(key(seed), step)``. So a run
+is a function of its config, and a resumed one repeats the uninterrupted one exactly.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import time
+from pathlib import Path
+from typing import Callable
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from jaxpose.data.crops import colour_jitter
+from jaxpose.errors import JaxposeInputError
+from jaxpose.models import init_variables
+from jaxpose.train.checkpoint import Checkpoints
+from jaxpose.train.config import AugmentConfig, TrainConfig
+from jaxpose.train.loader import Loader
+from jaxpose.train.sharding import (
+    batch_mesh,
+    batch_sharding,
+    check_batch_size,
+    local_slice,
+    put_batch,
+    put_replicated,
+    replicated,
+)
+from jaxpose.train.state import TrainState, lr_schedule, make_optimizer
+from jaxpose.train.tasks import Task, to_input
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN or infinite; the checkpoints on disk predate it."""
+
+
+def make_train_step(task: Task, augment: AugmentConfig, mesh) -> Callable:
+    """jit(state, batch, key) -> (state, loss), the batch split over ``mesh``."""
+    return _train_step(task.loss, augment, mesh)
+
+
+@functools.lru_cache(maxsize=16)
+def _train_step(loss_of: Callable, augment: AugmentConfig, mesh) -> Callable:
+    """Cached on what the step depends on, so runs of one task share a compilation."""
+
+    def step(state: TrainState, batch: dict, key: jax.Array):
+        key = jax.random.fold_in(key, state.step)
+        images = colour_jitter(key, to_input(batch["image"]), augment.brightness, augment.contrast)
+
+        def loss_fn(params):
+            variables = {"params": params, "batch_stats": state.batch_stats}
+            out, updates = state.apply_fn(variables, images, train=True, mutable=["batch_stats"])
+            return loss_of(out, batch), updates["batch_stats"]
+
+        (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        return state.apply_gradients(grads, batch_stats), loss
+
+    repl = replicated(mesh)
+    return jax.jit(step, in_shardings=(repl, batch_sharding(mesh), repl), out_shardings=(repl, repl))
+
+
+def initial_state(task: Task, cfg: TrainConfig, steps_per_epoch: int) -> TrainState:
+    variables = init_variables(task.model, (1, task.input_size, task.input_size, 1), cfg.seed)
+    return TrainState.create(task.model.apply, variables, make_optimizer(cfg, steps_per_epoch))
+
+
+def train(
+    task: Task,
+    cfg: TrainConfig,
+    train_indices: np.ndarray,
+    out_dir: str | Path,
+    *,
+    config: dict,
+    resume: bool = False,
+    progress: bool = True,
+    devices=None,
+    on_step: Callable[[int], None] | None = None,
+) -> TrainState:
+    """Train ``task`` for ``cfg.epochs``; ``config`` (plain dict) is stored with each checkpoint.
+
+    Checkpoints go to ``out_dir/checkpoints``, metrics to ``out_dir/metrics.jsonl``.
+    ``on_step(step)`` runs after each step (and its checkpoint).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    mesh = batch_mesh(devices)
+    check_batch_size(cfg.batch_size, mesh)
+    loader = Loader(
+        task.sample, train_indices, cfg.batch_size, cfg.seed,
+        workers=cfg.workers, prefetch=cfg.prefetch, rows=local_slice(cfg.batch_size),
+    )
+    spe = loader.steps_per_epoch
+    total = cfg.epochs * spe
+    schedule = lr_schedule(cfg, spe)
+    state = put_replicated(initial_state(task, cfg, spe), mesh)
+    ckpt = Checkpoints(out_dir / "checkpoints", cfg.checkpoint_every, cfg.keep_checkpoints)
+    try:
+        if ckpt.latest_step() is not None:
+            if not resume:
+                raise JaxposeInputError(
+                    f"{ckpt.directory} already holds checkpoints (step {ckpt.latest_step()}); "
+                    "pass --resume to continue that run, or choose another output folder"
+                )
+            tree, _ = ckpt.restore(state.checkpoint_tree(), config)
+            state = state.with_checkpoint_tree(put_replicated(tree, mesh))
+        step_fn = make_train_step(task, cfg.augment, mesh)
+        key = put_replicated(jax.random.key(cfg.seed), mesh)
+        log = _MetricsLog(out_dir / "metrics.jsonl", task.name)
+        start = int(state.step)
+        bar = tqdm(total=total, initial=start, desc=task.name, disable=not progress, unit="step")
+        for batch in loader.iterate(start, total):
+            t0 = time.perf_counter()
+            new_state, loss = step_fn(state, put_batch(batch.arrays, mesh), key)
+            loss = float(loss)  # waits for the step: the time is the step's alone
+            step_seconds = time.perf_counter() - t0
+            if not math.isfinite(loss):
+                raise TrainingDiverged(
+                    f"{task.name}: the loss is {loss} at step {batch.step + 1}; training stopped. "
+                    f"The last good checkpoint is step {ckpt.latest_step()} in {ckpt.directory}"
+                )
+            state, step = new_state, batch.step + 1
+            ckpt.save(step, state.checkpoint_tree(), _meta(config, step, spe), force=step == total)
+            record = log.add(
+                step=step, loss=loss, skipped=batch.skipped,
+                step_images_per_s=cfg.batch_size / step_seconds,
+                loader_images_per_s=loader.images_per_second(batch),
+            )
+            if step % cfg.log_every == 0 or step == total:
+                log.write(epoch=step / spe, lr=float(schedule(step)))
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss:.3g}", img_s=f"{record['step_images_per_s']:.1f}")
+            if on_step is not None:
+                on_step(step)
+        bar.close()
+        return state
+    finally:
+        ckpt.close()
+
+
+def _meta(config: dict, step: int, steps_per_epoch: int) -> dict:
+    epoch, batch = divmod(step, steps_per_epoch)
+    return {"config": config, "data_position": {"step": step, "epoch": epoch, "batch_in_epoch": batch}}
+
+
+class _MetricsLog:
+    """Averages since the last record; one JSON line per record, appended (resumes continue)."""
+
+    def __init__(self, path: Path, task: str):
+        self.path, self.task = path, task
+        self.t0 = time.perf_counter()
+        self.pending: list[dict] = []
+
+    def add(self, **values) -> dict:
+        self.pending.append(values)
+        return values
+
+    def write(self, **extra) -> None:
+        last = self.pending[-1]
+        record = {
+            "task": self.task,
+            "step": last["step"],
+            "loss": float(np.mean([p["loss"] for p in self.pending])),
+            "step_images_per_s": float(np.median([p["step_images_per_s"] for p in self.pending])),
+            "loader_images_per_s": float(np.median([p["loader_images_per_s"] for p in self.pending])),
+            "skipped_images": int(sum(p["skipped"] for p in self.pending)),
+            "elapsed_s": time.perf_counter() - self.t0,
+            **extra,
+        }
+        with open(self.path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+        self.pending = []

@@ -1,0 +1,167 @@
+"""What the loop trains: the landmark net on box crops, and the detector on whole images.
+
+A ``Task`` bundles the model, a sample function for the loader threads (NumPy/cv2: read,
+crop, geometric jitter) and a loss on the device. Targets are built on the device from the
+landmarks in window pixels, so only uint8 crops and a few coordinates cross to it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, UInt8
+
+from jaxpose.data import PoseDataset, in_frame
+from jaxpose.data.crops import CropJitter, apply_affine, invert_affine, jittered_affine, sample_jitter, warp_crop
+from jaxpose.geometry import Camera
+from jaxpose.heatmaps import decode_to_image, gaussian_heatmaps, heatmap_mse, input_to_heatmap, make_decoder
+from jaxpose.landmarks import landmark_boxes, project_landmarks
+from jaxpose.metrics.boxes import box_iou
+from jaxpose.models import DETECTOR_OUTPUTS, build_hrnet, decode_boxes, detector_loss
+from jaxpose.config import Config
+from jaxpose.train.config import AugmentConfig, HeatmapConfig
+from jaxpose.train.loader import SampleFn, evaluation_batches
+
+
+@dataclasses.dataclass(frozen=True)
+class Truth:
+    """Ground truth of a dataset: landmarks (full-image pixels), in-frame flags, boxes."""
+
+    uv: np.ndarray  # (n, k, 2)
+    visible: np.ndarray  # (n, k) bool
+    boxes: np.ndarray  # (n, 4)
+
+
+def ground_truth(ds: PoseDataset, points: np.ndarray, margin: float) -> Truth:
+    uv, visible = project_landmarks(jnp.asarray(points), jnp.asarray(ds.q), jnp.asarray(ds.t), ds.camera)
+    boxes = landmark_boxes(uv, ds.camera, margin)
+    return Truth(np.asarray(uv), np.asarray(visible), np.asarray(boxes))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)  # identity: it holds arrays and closures
+class Task:
+    name: str
+    model: nn.Module
+    input_size: int
+    sample: SampleFn
+    loss: Callable[[Array, dict], Array]
+    augment: AugmentConfig
+    truth: Truth
+
+
+def window_camera(size: int) -> Camera:
+    """The crop as an image of its own (for boxes clipped to the window)."""
+    return Camera(np.eye(3), np.zeros(5), size, size)
+
+
+def to_input(images: UInt8[Array, "b s s"]) -> Float[Array, "b s s 1"]:
+    return images.astype(jnp.float32)[..., None] / 255.0
+
+
+def _crop_sample(ds: PoseDataset, truth: Truth, i: int, box, size: int, margin: float, jitter: CropJitter) -> dict:
+    A = jittered_affine(np.asarray(box, np.float64), size, margin, jitter)
+    uv = apply_affine(A, truth.uv[i])
+    weight = truth.visible[i] & in_frame(uv, size, size)
+    return {
+        "image": warp_crop(ds.load_image(i), A, size),
+        "uv": uv.astype(np.float32),
+        "weight": weight.astype(np.float32),
+        "affine": A,
+        "valid": np.float32(1.0),
+    }
+
+
+def landmark_task(
+    ds: PoseDataset, points: np.ndarray, cfg: Config, truth: Truth, boxes: np.ndarray | None = None
+) -> Task:
+    """Crops around ``boxes`` (default: the ground-truth boxes), jittered when training."""
+    size, hm = cfg.heatmaps.input_size, cfg.heatmaps
+    boxes = truth.boxes if boxes is None else boxes
+
+    def sample(i: int, rng: np.random.Generator | None) -> dict:
+        jitter = CropJitter() if rng is None else sample_jitter(rng, cfg.train.augment)
+        return _crop_sample(ds, truth, i, boxes[i], size, hm.margin, jitter)
+
+    def loss(out, batch):
+        stride = size / out.shape[2]
+        target = gaussian_heatmaps(input_to_heatmap(batch["uv"], stride), out.shape[1], out.shape[2], hm.sigma)
+        return heatmap_mse(out, target.astype(out.dtype), batch["weight"] * batch["valid"][:, None])
+
+    model = build_hrnet(cfg.model, len(points))
+    return Task("landmarks", model, size, sample, loss, cfg.train.augment, truth)
+
+
+def detector_task(ds: PoseDataset, cfg: Config, truth: Truth) -> Task:
+    """The whole image letterboxed into the window; boxes from the landmarks in the window."""
+    det = cfg.detector
+    size = det.input_size
+    full = np.array([-0.5, -0.5, ds.camera.width - 0.5, ds.camera.height - 0.5])
+    camera = window_camera(size)
+
+    def sample(i: int, rng: np.random.Generator | None) -> dict:
+        jitter = CropJitter() if rng is None else sample_jitter(rng, det.train.augment)
+        return _crop_sample(ds, truth, i, full, size, 1.0, jitter)
+
+    def loss(out, batch):
+        boxes = landmark_boxes(batch["uv"], camera, cfg.landmarks.margin)
+        return detector_loss(out, boxes, size, det.sigma, det.size_weight, batch["valid"])
+
+    model = build_hrnet(det.model, DETECTOR_OUTPUTS)
+    return Task("detector", model, size, sample, loss, det.train.augment, truth)
+
+
+def predictor(task: Task, cfg: Config):
+    """jit(variables, images, affines) -> the task's prediction in full-image pixels."""
+    return _predictor(task.name, task.model, task.input_size, cfg.heatmaps, cfg.detector.radius)
+
+
+@functools.lru_cache(maxsize=8)
+def _predictor(name: str, model: nn.Module, input_size: int, hm: HeatmapConfig, radius: int):
+    """Cached on what the prediction depends on: crops from other boxes reuse the compilation."""
+    if name == "landmarks":
+        decoder = make_decoder(hm.decoder, beta=hm.beta, radius=hm.radius, blur_sigma=hm.dark_blur_sigma)
+
+        def predict(variables, images, affines):
+            out = model.apply(variables, to_input(images), train=False)
+            return decode_to_image(decoder, out, affines, input_size)
+
+    else:
+
+        def predict(variables, images, affines):
+            out = model.apply(variables, to_input(images), train=False)
+            boxes, conf = decode_boxes(out, input_size, radius)
+            # Evaluation crops are not rotated, so the box stays axis-aligned in the image.
+            corners = apply_affine(invert_affine(affines), boxes.reshape(-1, 2, 2))
+            return corners.reshape(-1, 4), conf
+
+    return jax.jit(predict)
+
+
+def predict_all(task: Task, cfg: Config, variables: dict, indices: np.ndarray, batch_size: int, workers: int):
+    """(predictions, confidences, valid) for ``indices``, un-augmented, in full-image pixels;
+    ``valid`` is False for images that could not be read (their rows are meaningless)."""
+    predict = predictor(task, cfg)
+    preds, confs, valid = [], [], []
+    for _, arrays in evaluation_batches(task.sample, indices, batch_size, workers):
+        p, c = predict(variables, arrays["image"], arrays["affine"])
+        preds.append(np.asarray(p))
+        confs.append(np.asarray(c))
+        valid.append(arrays["valid"] > 0)
+    return np.concatenate(preds), np.concatenate(confs), np.concatenate(valid)
+
+
+def landmark_errors(truth: Truth, indices: np.ndarray, uv: np.ndarray) -> dict:
+    """Pixel errors of the landmarks in frame."""
+    err = np.linalg.norm(uv - truth.uv[indices], axis=-1)[truth.visible[indices]]
+    return {"median_px": float(np.median(err)), "mean_px": float(np.mean(err)), "p90_px": float(np.percentile(err, 90)), "n": int(err.size)}
+
+
+def box_scores(truth: Truth, indices: np.ndarray, boxes: np.ndarray) -> dict:
+    iou = np.asarray(box_iou(jnp.asarray(truth.boxes[indices]), jnp.asarray(boxes)))
+    return {"iou_mean": float(iou.mean()), "iou_median": float(np.median(iou)), "n": int(iou.size)}

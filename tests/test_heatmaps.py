@@ -1,0 +1,100 @@
+"""Heatmap targets, the eq. (2) loss and the sub-pixel decoders."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxpose.data.crops import apply_affine, square_crop_affine
+from jaxpose.heatmaps import (
+    argmax_quarter,
+    dark,
+    decode_to_image,
+    gaussian_heatmaps,
+    heatmap_mse,
+    input_to_heatmap,
+    make_decoder,
+    soft_argmax,
+)
+
+SIDE = 64
+
+
+@pytest.fixture(scope="module")
+def peaks():
+    """Random sub-pixel centres away from the border, and their Gaussian maps for sigma 1 and 2."""
+    c = jnp.asarray(np.random.default_rng(0).uniform(12, SIDE - 13, (2, 20, 2)))
+    return c, {s: gaussian_heatmaps(c, SIDE, SIDE, s) for s in (1.0, 2.0)}
+
+
+def test_target_is_a_unit_gaussian_at_the_subpixel_centre():
+    c = jnp.array([[[10.3, 20.8]]])
+    h = gaussian_heatmaps(c, 32, 40, 2.0)
+    assert h.shape == (1, 32, 40, 1)
+    y, x = np.mgrid[:32, :40]
+    expected = np.exp(-((x - 10.3) ** 2 + (y - 20.8) ** 2) / 8.0)
+    np.testing.assert_allclose(h[0, :, :, 0], expected, rtol=1e-12)
+
+
+@pytest.mark.parametrize("sigma", [1.0, 2.0])
+@pytest.mark.parametrize(
+    "decode, tol",
+    [
+        (lambda h, s: soft_argmax(h), 0.05),
+        (lambda h, s: soft_argmax(h, 1.0, radius=int(3 * s)), 0.05),
+        (lambda h, s: dark(h), 0.05),
+        (lambda h, s: dark(h, blur_sigma=s), 0.05),
+        (lambda h, s: argmax_quarter(h), 0.25),
+    ],
+    ids=["soft_argmax", "soft_argmax_window", "dark", "dark_blur", "argmax_quarter"],
+)
+def test_decoders_recover_subpixel_peaks(peaks, sigma, decode, tol):
+    c, maps = peaks
+    err = np.abs(np.asarray(decode(maps[sigma], sigma) - c))
+    assert err.max() < tol
+    # Not trivially exact: the integer argmax alone misses by up to 0.5 px.
+    assert np.abs(np.round(np.asarray(c)) - np.asarray(c)).max() > 0.4
+
+
+def test_windowed_soft_argmax_ignores_background_the_global_one_does_not(peaks):
+    c, maps = peaks
+    clutter = maps[2.0] + 0.05 * jnp.asarray(np.random.default_rng(1).uniform(size=maps[2.0].shape))
+    err_global = np.abs(np.asarray(soft_argmax(clutter) - c)).max()
+    err_window = np.abs(np.asarray(soft_argmax(clutter, radius=6) - c)).max()
+    assert err_window < 0.15 < err_global
+
+
+def test_soft_argmax_gradient_is_finite_with_negative_pixels():
+    h = gaussian_heatmaps(jnp.array([[[20.4, 30.2]]]), SIDE, SIDE, 2.0) - 0.01
+    g = jax.grad(lambda h: soft_argmax(h, 2.0, radius=6).sum())(h)
+    assert np.all(np.isfinite(np.asarray(g))) and np.abs(np.asarray(g)).max() > 0
+
+
+@pytest.mark.parametrize("name", ["soft_argmax", "soft_argmax_window", "argmax_quarter", "dark"])
+def test_decode_to_image_maps_back_through_the_crop(name):
+    # Landmarks in a 480x300 image, a rotated crop of 64 px and 1/4-resolution heatmaps.
+    uv = jnp.asarray(np.random.default_rng(2).uniform([200, 120], [260, 170], (1, 6, 2)))
+    A = jnp.asarray(square_crop_affine(np.array([190.0, 110.0, 270.0, 180.0]), SIDE, 1.25, rotation_deg=25.0))[None]
+    hm = gaussian_heatmaps(input_to_heatmap(apply_affine(A, uv), 4.0), 16, 16, 1.0)
+    got, conf = decode_to_image(make_decoder(name, radius=3), hm, A, SIDE)
+    # One heatmap pixel is 4 window pixels = 4 * 80 * 1.25 / 64 = 6.25 image pixels.
+    tol = {"argmax_quarter": 0.25, "soft_argmax": 0.05, "soft_argmax_window": 0.05, "dark": 0.05}[name] * 6.25
+    assert np.abs(np.asarray(got - uv)).max() < tol
+    np.testing.assert_allclose(conf, hm.max(axis=(1, 2)))
+
+
+def test_unknown_decoder_names_the_valid_ones():
+    with pytest.raises(ValueError, match="argmax_quarter"):
+        make_decoder("argmax")
+
+
+def test_loss_is_eq2_visibility_weighted():
+    rng = np.random.default_rng(3)
+    pred, target = (jnp.asarray(rng.normal(size=(2, 8, 8, 3))) for _ in range(2))
+    v = jnp.array([[1.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    per = np.mean((np.asarray(pred) - np.asarray(target)) ** 2, axis=(1, 2))
+    expected = np.mean(np.sum(np.asarray(v) * per, axis=1) / 3)
+    assert float(heatmap_mse(pred, target, v)) == pytest.approx(expected, rel=1e-12)
+    assert float(heatmap_mse(target, target, v)) == 0.0
+    # An invisible landmark's map does not matter.
+    assert float(heatmap_mse(pred.at[1, :, :, 0].set(9.0), target, v)) == pytest.approx(expected, rel=1e-12)

@@ -1,0 +1,107 @@
+"""HRNet topology against the official parameter counts, shapes, gradients, PyTorch parity."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxpose.models import hrnet_small, init_variables
+from jaxpose.models.hrnet import ConvBN, HRNet
+
+
+def _n_params(tree) -> int:
+    return sum(math.prod(x.shape) for x in jax.tree.leaves(tree))
+
+
+@pytest.mark.parametrize("width, millions", [(32, 28.5), (48, 63.6)])
+def test_parameter_count_matches_official(width, millions):
+    # Official pose_hrnet (RGB input, 17 COCO joints); BN running statistics are not parameters.
+    model = HRNet(n_out=17, width=width, head="quarter")
+    shapes = jax.eval_shape(lambda: model.init(jax.random.key(0), jnp.zeros((1, 256, 192, 3), jnp.float32)))
+    assert set(shapes) == {"params", "batch_stats"}
+    assert round(_n_params(shapes["params"]) / 1e6, 1) == millions
+
+
+# The full head is tested on a two-stage net: the stages are covered by "quarter", and each
+# distinct network costs a compilation.
+SMALL = {"quarter": dict(head="quarter"), "full": dict(head="full", head_channels=8, stage_modules=(1,), stage_blocks=(1,))}
+
+
+@pytest.fixture(scope="module")
+def small():
+    """Per head: the model, its variables, and a jitted (output, gradients) of a random projection."""
+    x = jax.random.uniform(jax.random.key(1), (2, 64, 64, 1), jnp.float32)
+    out = {}
+    for head, kwargs in SMALL.items():
+        model = hrnet_small(n_out=5, width=8, **kwargs)
+        variables = init_variables(model, x.shape, seed=0)
+
+        def loss(params, model=model, variables=variables):
+            y, _ = model.apply({**variables, "params": params}, x, train=True, mutable=["batch_stats"])
+            w = jax.random.normal(jax.random.key(2), y.shape, y.dtype)
+            return jnp.sum(y * w), y
+
+        grads, y = jax.jit(jax.grad(loss, has_aux=True))(variables["params"])
+        out[head] = (model, variables, y, grads)
+    return x, out
+
+
+@pytest.mark.parametrize("head, side", [("quarter", 16), ("full", 64)])
+def test_output_shapes(small, head, side):
+    y = small[1][head][2]
+    assert y.shape == (2, side, side, 5) and y.dtype == jnp.float32
+
+
+def test_input_not_multiple_of_32_is_an_error(small):
+    x, models = small
+    model, variables = models["quarter"][:2]
+    with pytest.raises(ValueError, match="multiple of 32"):
+        model.apply(variables, x[:, :48])
+
+
+@pytest.mark.parametrize("head", ["quarter", "full"])
+def test_gradients_reach_every_parameter(small, head):
+    grads = small[1][head][3]
+    flat = jax.tree_util.tree_flatten_with_path(grads)[0]
+    dead = [jax.tree_util.keystr(p) for p, g in flat if not np.any(np.abs(np.asarray(g)) > 0)]
+    assert not dead and len(flat) > 40
+
+
+def test_official_initialisation(small):
+    model, v = small[1]["quarter"][:2]
+    again = init_variables(model, (2, 64, 64, 1), seed=0)
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), v, again))
+    kernels = np.concatenate([np.ravel(k) for k in jax.tree.leaves(v["params"]) if k.ndim == 4])
+    assert abs(kernels.std() - 1e-3) < 1e-4
+    assert all(float(jnp.abs(m).max()) == 0 for m in jax.tree.leaves(v["batch_stats"])[::2])
+
+
+def test_stride2_conv_pads_symmetrically_like_pytorch():
+    # A centre-tap kernel: with PyTorch padding (1, 1) output (1, 1) is input (2, 2); flax's
+    # "SAME" pads (0, 1) on an even input and would read input (3, 3) there instead.
+    layer = ConvBN(1, stride=2, relu=False)
+    x = jnp.zeros((1, 8, 8, 1), jnp.float32).at[0, 2, 2, 0].set(1.0)
+    v = layer.init(jax.random.key(0), x, train=False)
+    kernel = jnp.zeros((3, 3, 1, 1), jnp.float32).at[1, 1].set(1.0)
+    v = {**v, "params": {**v["params"], "Conv_0": {"kernel": kernel}}}
+    y = layer.apply(v, x, train=False)
+    assert y.shape == (1, 4, 4, 1)
+    assert float(y[0, 1, 1, 0]) == pytest.approx(1 / math.sqrt(1 + 1e-5), rel=1e-6)
+    assert float(jnp.abs(y).sum()) == pytest.approx(float(y[0, 1, 1, 0]))
+
+
+def test_batchnorm_update_matches_pytorch_momentum_and_epsilon():
+    layer = ConvBN(3, kernel=1, relu=False)
+    x = jax.random.normal(jax.random.key(0), (4, 5, 5, 3), jnp.float32) * 2 + 1
+    v = layer.init(jax.random.key(1), x, train=False)
+    assert "bias" not in v["params"]["Conv_0"]
+    y, updates = layer.apply(v, x, train=True, mutable=["batch_stats"])
+    z = np.asarray(x @ v["params"]["Conv_0"]["kernel"][0, 0])
+    stats = updates["batch_stats"]["BatchNorm_0"]
+    # PyTorch momentum 0.1: running = 0.9 running + 0.1 batch (from mean 0, var 1).
+    np.testing.assert_allclose(stats["mean"], 0.1 * z.mean(axis=(0, 1, 2)), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(stats["var"], 0.9 + 0.1 * z.var(axis=(0, 1, 2)), rtol=1e-5)
+    expected = (z - z.mean(axis=(0, 1, 2))) / np.sqrt(z.var(axis=(0, 1, 2)) + 1e-5)
+    np.testing.assert_allclose(y, expected, rtol=1e-4, atol=1e-4)

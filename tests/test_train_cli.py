@@ -1,0 +1,52 @@
+"""The training CLIs end to end on a tiny synthetic set: detector boxes feed the landmark net."""
+
+import json
+
+import pytest
+
+from experiments import bench_train, train_detector, train_landmarks
+from jaxpose.data.synthetic import write_dataset
+from jaxpose.errors import JaxposeInputError
+
+TINY = "{width: 8, stage1_planes: 8, stage1_blocks: 1, stage_modules: [1, 1], stage_blocks: [1, 1], head: quarter}"
+TRAIN = "{epochs: 1, batch_size: 4, lr_step_epochs: [], workers: 2, checkpoint_every: 100}"
+# The landmark loop is tested in test_train_loop; here 0 epochs checks the CLI's wiring only.
+TRAIN_NONE = "{epochs: 0, batch_size: 4, workers: 2}"
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synthetic")
+    write_dataset(root, n=30, seed=0, scale=0.1, progress=False)
+    return root
+
+
+def test_detector_then_landmarks_on_its_boxes(root, tmp_path, capsys):
+    common = ["--set", f"data.root={root}", "--no-progress"]
+    det = train_detector.main(
+        common + ["--out", str(tmp_path / "det"), "--set", f"detector.model={TINY}", "--set", f"detector.train={TRAIN}",
+                  "--set", "detector.input_size=64"]
+    )
+    boxes = json.loads((tmp_path / "det" / "heldout_boxes.json").read_text())
+    assert len(boxes) == det["boxes"]["n"] == 4 and 0.0 <= det["boxes"]["iou_mean"] <= 1.0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == det
+    lm = train_landmarks.main(
+        common + ["--out", str(tmp_path / "lm"), "--set", f"model={TINY}", "--set", f"train={TRAIN_NONE}",
+                  "--set", "heatmaps.input_size=64", "--boxes", str(tmp_path / "det" / "heldout_boxes.json")]
+    )
+    assert lm["gt_boxes"]["n"] > 0 and lm["detector_boxes"]["n"] == lm["gt_boxes"]["n"]
+    assert lm["detector_boxes"] != lm["gt_boxes"]  # other crops, other predictions
+    assert json.loads((tmp_path / "lm" / "eval.json").read_text()) == lm
+
+
+def test_missing_dataset_says_how_to_make_one(tmp_path):
+    with pytest.raises(JaxposeInputError, match="make_synthetic"):
+        train_landmarks.main(["--set", f"data.root={tmp_path / 'none'}", "--out", str(tmp_path / "o")])
+
+
+def test_bench_params_only_prints_one_json_line(tmp_path, capsys):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(f"model: {TINY}\nheatmaps: {{input_size: 64}}\n")
+    report = bench_train.main(["--params-only", "--config", str(cfg)])
+    assert set(report) == {"params"} and 10_000 < report["params"] < 1_000_000
+    assert json.loads(capsys.readouterr().out) == report

@@ -1,0 +1,164 @@
+"""Training: resume after a kill, NaN stop, config mismatch, metrics, overfitting, ensemble."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxpose.config import Config, DataConfig, config_to_dict
+from jaxpose.data import fold_indices, open_split
+from jaxpose.data.synthetic import write_dataset
+from jaxpose.data.tango import TANGO_LANDMARKS
+from jaxpose.errors import JaxposeInputError
+from jaxpose.models import init_variables
+from jaxpose.train.checkpoint import Checkpoints
+from jaxpose.train.config import HeatmapConfig, ModelConfig, TrainConfig
+from jaxpose.train.ensemble import ensemble_heatmaps, stack_variables
+from jaxpose.train.loader import Loader
+from jaxpose.train.loop import TrainingDiverged, train
+from jaxpose.train.tasks import ground_truth, landmark_task, predict_all
+
+TINY = ModelConfig(width=8, stage1_planes=8, stage1_blocks=1, stage_modules=(1, 1), stage_blocks=(1, 1), head="quarter")
+
+
+def tiny_config(root: str, **train) -> Config:
+    return Config(
+        data=DataConfig(root=root),
+        model=TINY,
+        heatmaps=HeatmapConfig(input_size=64, sigma=1.5, decoder="soft_argmax_window", radius=4),
+        train=TrainConfig(
+            epochs=1, batch_size=4, lr_step_epochs=(), checkpoint_every=2, workers=2, prefetch=2, log_every=2, **train
+        ),
+    )
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synthetic")
+    write_dataset(root, n=30, seed=0, scale=0.1, progress=False)
+    cfg = tiny_config(str(root))
+    ds = open_split(root, "train")
+    truth = ground_truth(ds, TANGO_LANDMARKS, cfg.landmarks.margin)
+    task = landmark_task(ds, TANGO_LANDMARKS, cfg, truth)
+    train_idx, held = fold_indices(len(ds), 1, 6)
+    return cfg, ds, task, train_idx, held
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tiny, tmp_path_factory):
+    cfg, _, task, train_idx, _ = tiny
+    out = tmp_path_factory.mktemp("run_a")
+    state = train(task, cfg.train, train_idx, out, config=config_to_dict(cfg), progress=False)
+    return out, state
+
+
+def _same(a, b) -> bool:
+    return jax.tree.all(jax.tree.map(lambda x, y: bool(jnp.array_equal(x, y)), a, b))
+
+
+class Kill(Exception):
+    pass
+
+
+def test_resume_after_kill_equals_uninterrupted(tiny, uninterrupted, tmp_path):
+    cfg, _, task, train_idx, _ = tiny
+    _, reference = uninterrupted
+
+    def kill_at_3(step):
+        if step == 3:
+            raise Kill
+
+    with pytest.raises(Kill):
+        train(task, cfg.train, train_idx, tmp_path, config=config_to_dict(cfg), progress=False, on_step=kill_at_3)
+    assert Checkpoints(tmp_path / "checkpoints", 2, 2).latest_step() == 2
+    resumed = train(task, cfg.train, train_idx, tmp_path, config=config_to_dict(cfg), resume=True, progress=False)
+    assert int(resumed.step) == int(reference.step) == 5
+    assert _same(resumed.params, reference.params) and _same(resumed.batch_stats, reference.batch_stats)
+    assert _same(resumed.opt_state, reference.opt_state)
+    assert not _same(resumed.params, init_variables(task.model, (1, 64, 64, 1), 0)["params"])
+
+
+def test_existing_run_needs_resume_and_the_same_config(tiny, uninterrupted):
+    cfg, _, task, train_idx, _ = tiny
+    out, _ = uninterrupted
+    with pytest.raises(JaxposeInputError, match="--resume"):
+        train(task, cfg.train, train_idx, out, config=config_to_dict(cfg), progress=False)
+    other = dataclasses.replace(cfg, heatmaps=dataclasses.replace(cfg.heatmaps, sigma=2.0))
+    with pytest.raises(JaxposeInputError, match=r"heatmaps\.sigma: checkpoint has 1\.5, this run has 2\.0"):
+        train(task, cfg.train, train_idx, out, config=config_to_dict(other), resume=True, progress=False)
+
+
+def test_metrics_are_jsonl_with_both_throughputs(uninterrupted):
+    out, _ = uninterrupted
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [2, 4, 5]
+    for r in records:
+        assert np.isfinite(r["loss"]) and r["loss"] > 0
+        assert r["step_images_per_s"] > 0 and r["loader_images_per_s"] > 0 and r["lr"] == 1e-3
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tiny, tmp_path):
+    cfg, _, task, train_idx, _ = tiny
+    loader = Loader(task.sample, train_idx, 4, cfg.train.seed)
+    seen = set(loader.batch_indices(0)) | set(loader.batch_indices(1)) | set(loader.batch_indices(2))
+    poisoned = next(i for i in loader.batch_indices(3) if i not in seen)  # first used at step 4
+
+    def sample(i, rng):
+        s = task.sample(i, rng)
+        return {**s, "uv": s["uv"] * np.nan} if i == poisoned else s
+
+    bad = dataclasses.replace(task, sample=sample)
+    with pytest.raises(TrainingDiverged, match=r"nan at step 4.*last good checkpoint is step 2"):
+        train(bad, cfg.train, train_idx, tmp_path, config=config_to_dict(cfg), progress=False)
+    assert Checkpoints(tmp_path / "checkpoints", 2, 2).latest_step() == 2
+
+
+def test_corrupt_image_is_skipped_and_logged(tiny, tmp_path, caplog):
+    cfg, ds, task, train_idx, _ = tiny
+    loader = Loader(task.sample, train_idx, 4, cfg.train.seed)
+    victim = loader.batch_indices(0)[1]
+    path = ds.image_path(victim)
+    original = path.read_bytes()
+    try:
+        path.write_bytes(b"not a jpeg")
+        batch = loader.build(0)
+    finally:
+        path.write_bytes(original)
+    assert batch.skipped == 1 and "skipping image" in caplog.text
+    np.testing.assert_array_equal(batch.arrays["valid"], [1, 0, 1, 1])
+    assert not batch.arrays["image"][1].any() and batch.arrays["image"][0].any()
+
+
+def test_loss_falls_when_overfitting_a_few_crops(tiny, tmp_path):
+    cfg, _, task, train_idx, _ = tiny
+    few = dataclasses.replace(task, sample=lambda i, rng: task.sample(i, None))  # no geometric jitter
+    run = dataclasses.replace(cfg.train, epochs=40, checkpoint_every=1000, log_every=10)
+    train(few, run, train_idx[:4], tmp_path, config=config_to_dict(cfg), progress=False)
+    losses = [json.loads(line)["loss"] for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert losses[-1] < 0.5 * losses[0]
+
+
+def test_vmapped_ensemble_equals_the_loop(tiny, uninterrupted):
+    _, _, task, _, _ = tiny
+    _, trained = uninterrupted
+    folds = [trained.variables, init_variables(task.model, (1, 64, 64, 1), 1), init_variables(task.model, (1, 64, 64, 1), 2)]
+    images = jax.random.uniform(jax.random.key(0), (2, 64, 64, 1), jnp.float32)
+    got = jax.jit(lambda s, x: ensemble_heatmaps(task.model, s, x))(stack_variables(folds), images)
+    apply = jax.jit(task.model.apply)
+    loop = np.mean([apply(v, images) for v in folds], axis=0)
+    np.testing.assert_allclose(got, loop, rtol=1e-5, atol=1e-7)
+
+
+def test_prediction_maps_back_to_full_image_pixels(tiny, uninterrupted):
+    cfg, ds, task, _, held = tiny
+    _, trained = uninterrupted
+    uv, conf, valid = predict_all(task, cfg, trained.variables, held, 4, 2)
+    assert uv.shape == (len(held), 11, 2) and conf.shape == (len(held), 11) and valid.all()
+    # Untrained-ish, but every prediction lies in its crop, i.e. near the satellite's box.
+    boxes = task.truth.boxes[held]
+    side = 1.25 * np.max(boxes[:, 2:] - boxes[:, :2], axis=1)
+    centre = 0.5 * (boxes[:, :2] + boxes[:, 2:])
+    assert np.all(np.abs(uv - centre[:, None]) <= side[:, None, None] / 2 + 1e-3)
