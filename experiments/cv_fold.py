@@ -1,0 +1,368 @@
+"""The whole pipeline over a cross-validation fold, scored and reported.
+
+    python -m experiments.cv_fold [--config configs/quick.yaml] [--fold 1|all] [--out runs/quick]
+
+With no arguments: the quick CPU config on the synthetic set (generated if missing), fold 1.
+
+Stages, each cached in the run folder (a rerun after a crash or a kill continues from the
+stage it reached; training resumes from its last checkpoint):
+
+  data          generate the synthetic SPEED-format set if ``data.root`` does not exist
+  landmarks     triangulate the landmark model from ``landmarks.annotations``
+  ground_truth  ground-truth 2D landmarks, visibility and boxes of every training image
+  detector      train the detector on the other folds; boxes of the held-out fold
+  landmark_net  train the landmark HRNet on the other folds; landmarks of the held-out
+                fold, from crops around the detector's boxes
+  init          RANSAC PnP on the predicted landmarks
+  refine        SA-LMPE over the whole fold in one batched call
+  score         metrics.json: the paper's Table 1 before and after SA-LMPE
+  report        report.md and its figures
+
+``--fold all`` runs every fold into ``<out>/fold<k>`` and aggregates them in ``<out>``.
+The last stdout line is the fold's (or the aggregate's) metrics as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.cli import run_and_report
+from jaxpose.config import Config, add_config_arguments, config_to_dict, load_config
+from jaxpose.data import fold_indices, open_split
+from jaxpose.data.synthetic import write_dataset
+from jaxpose.errors import JaxposeInputError
+from jaxpose.geometry import project
+from jaxpose.io import atomic_write, atomic_write_json, atomic_write_text
+from jaxpose.landmarks import read_annotations, read_landmarks, triangulate, write_landmarks
+from jaxpose.metrics import iou_report, pose_report
+from jaxpose.pose import ransac_pnp, salmpe
+from jaxpose.report import figures, tables
+from jaxpose.stages import StageRunner
+from jaxpose.train.loop import train
+from jaxpose.train.tasks import Truth, detector_task, ground_truth, landmark_task, predict_all
+
+STAGES = ["data", "landmarks", "ground_truth", "detector", "landmark_net", "init", "refine", "score", "report"]
+# What determines each trained model (stored with its checkpoints; a resume under another
+# config is refused, naming the field).
+DETECTOR_SECTIONS = ("data", "landmarks", "detector")
+LANDMARK_SECTIONS = ("data", "landmarks", "model", "heatmaps", "train")
+MONTAGE_IMAGES = 8
+QUICK_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "quick.yaml"
+
+log = logging.getLogger("cv_fold")
+
+
+# --- checks before anything runs ------------------------------------------------------------
+
+
+def check_config(cfg: Config, fold: int) -> None:
+    """Errors that must stop the job before any generation or training."""
+    if not 1 <= fold <= cfg.data.n_folds:
+        raise JaxposeInputError(f"--fold {fold} is out of range 1..{cfg.data.n_folds} (data.n_folds)")
+    for name, size in (("heatmaps.input_size", cfg.heatmaps.input_size), ("detector.input_size", cfg.detector.input_size)):
+        if size % 32:
+            raise JaxposeInputError(f"{name} = {size}: HRNet's four branches need a multiple of 32")
+
+
+def annotation_path(cfg: Config) -> Path:
+    path = Path(cfg.landmarks.annotations)
+    return path if path.is_absolute() else Path(cfg.data.root) / path
+
+
+# --- stages -------------------------------------------------------------------------------
+
+
+def stage_data(cfg: Config) -> dict:
+    root = Path(cfg.data.root)
+    if root.exists():
+        return {"generated": False, "root": str(root)}
+    s = cfg.synthetic
+    summary = write_dataset(root, n=s.n, seed=s.seed, scale=s.scale)
+    return {"generated": True, **summary}
+
+
+def stage_landmarks(cfg: Config, ds, run_dir: Path) -> dict:
+    path = annotation_path(cfg)
+    if not path.exists():
+        raise JaxposeInputError(f"{path}: no landmark annotation file (landmarks.annotations)")
+    ann = read_annotations(path)
+    if len(ann.names) < 4:
+        raise JaxposeInputError(f"{path}: {len(ann.names)} landmarks; PnP needs at least 4")
+    index = {f: i for i, f in enumerate(ds.filenames)}
+    missing = [f for f in ann.filenames if f not in index]
+    if missing:
+        raise JaxposeInputError(f"{path}: annotated image {missing[0]!r} is not in the training labels")
+    rows = np.array([index[f] for f in ann.filenames])
+    lm = triangulate(
+        ann, ds.q[rows], ds.t[rows], ds.native_camera,
+        min_views=cfg.landmarks.min_views, min_ray_angle_deg=cfg.landmarks.min_ray_angle_deg,
+        max_steps=cfg.landmarks.max_steps,
+    )
+    if ds.scale != 1.0:  # the model is in metres: nothing to rescale
+        log.info("annotations are in native pixels; the images are read at scale %s", ds.scale)
+    write_landmarks(run_dir / "landmarks.json", lm, annotations=str(path))
+    return {"n_landmarks": len(lm.names), "rms_px_mean": float(np.mean(lm.rms_px))}
+
+
+def stage_ground_truth(ds, points: np.ndarray, cfg: Config, run_dir: Path) -> dict:
+    truth = ground_truth(ds, points, cfg.landmarks.margin)
+    atomic_write(run_dir / "ground_truth.npz", lambda p: np.savez(p, **dataclasses.asdict(truth)))
+    return {"n_images": len(ds), "visible_per_image": float(truth.visible.sum(1).mean())}
+
+
+def load_truth(run_dir: Path) -> Truth:
+    with np.load(run_dir / "ground_truth.npz") as f:
+        return Truth(uv=f["uv"], visible=f["visible"], boxes=f["boxes"])
+
+
+def _sections(cfg: Config, names: tuple[str, ...]) -> dict:
+    full = config_to_dict(cfg)
+    return {k: full[k] for k in names}
+
+
+def stage_detector(cfg, ds, truth, train_idx, held, run_dir: Path, progress: bool) -> dict:
+    task = detector_task(ds, cfg, truth)
+    run = cfg.detector.train
+    state = train(task, run, train_idx, run_dir / "detector", config=_sections(cfg, DETECTOR_SECTIONS),
+                  resume=True, progress=progress)
+    boxes, conf, valid = predict_all(task, cfg, state.variables, held, run.batch_size, run.workers)
+    atomic_write(run_dir / "boxes.npz", lambda p: np.savez(p, boxes=boxes, confidence=conf, valid=valid))
+    return {**iou_report(truth.boxes[held][valid], boxes[valid]), "skipped_images": int((~valid).sum())}
+
+
+def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, progress: bool) -> dict:
+    with np.load(run_dir / "boxes.npz") as f:
+        held_boxes, box_valid = f["boxes"], f["valid"]
+    task = landmark_task(ds, points, cfg, truth)
+    state = train(task, cfg.train, train_idx, run_dir / "landmark_net", config=_sections(cfg, LANDMARK_SECTIONS),
+                  resume=True, progress=progress)
+    boxes = np.array(truth.boxes, copy=True)
+    boxes[held] = np.where(box_valid[:, None], held_boxes, truth.boxes[held])
+    boxed = landmark_task(ds, points, cfg, truth, boxes=boxes)
+    uv, conf, valid = predict_all(boxed, cfg, state.variables, held, cfg.train.batch_size, cfg.train.workers)
+    valid &= box_valid
+    atomic_write(run_dir / "landmarks_pred.npz", lambda p: np.savez(p, uv=uv, confidence=conf, valid=valid))
+    err = np.linalg.norm(uv - truth.uv[held], axis=-1)[truth.visible[held] & valid[:, None]]
+    return {"err_px_mean": float(err.mean()), "err_px_median": float(np.median(err)), "skipped_images": int((~valid).sum())}
+
+
+def stage_init(cfg, ds, points, run_dir: Path) -> dict:
+    with np.load(run_dir / "landmarks_pred.npz") as f:
+        uv, conf = f["uv"], f["confidence"]
+    init = ransac_pnp(uv, points, ds.camera.K, ds.camera.dist, conf, cfg.pose)
+    atomic_write(run_dir / "init.npz", lambda p: np.savez(p, q=init.q, t=init.t, success=init.success, stage=init.stage))
+    return {"success_rate": float(init.success.mean())}
+
+
+def stage_refine(cfg, ds, points, run_dir: Path) -> dict:
+    with np.load(run_dir / "landmarks_pred.npz") as f:
+        uv, conf = f["uv"], f["confidence"]
+    with np.load(run_dir / "init.npz") as f:
+        q0, t0 = f["q"], f["t"]
+    args = (jnp.asarray(uv), jnp.asarray(points), ds.camera, jnp.asarray(q0), jnp.asarray(t0), jnp.asarray(conf))
+    t_start = time.perf_counter()
+    res = jax.block_until_ready(salmpe(*args, config=cfg.pose))
+    seconds = time.perf_counter() - t_start
+    out = {k: np.asarray(v) for k, v in res._asdict().items()}
+    atomic_write(run_dir / "refined.npz", lambda p: np.savez(p, **out))
+    return {"seconds_with_compile": seconds, "converged_rate": float(out["converged"].mean())}
+
+
+def _reprojection_errors(uv, points, q, t, camera) -> np.ndarray:
+    X = jnp.broadcast_to(jnp.asarray(points), (len(q),) + points.shape)
+    return np.linalg.norm(uv - np.asarray(project(jnp.asarray(q), jnp.asarray(t), X, camera)), axis=-1)
+
+
+def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, points) -> dict:
+    """metrics.json of a fold, and the per-image arrays behind it (for aggregation)."""
+    box = np.load(run_dir / "boxes.npz")
+    lmp = np.load(run_dir / "landmarks_pred.npz")
+    init = np.load(run_dir / "init.npz")
+    ref = np.load(run_dir / "refined.npz")
+    valid = lmp["valid"]
+    q_gt, t_gt = ds.q[held][valid], ds.t[held][valid]
+    err = np.linalg.norm(lmp["uv"] - truth.uv[held], axis=-1)[truth.visible[held] & valid[:, None]]
+    finite = np.all(np.isfinite(lmp["uv"]), -1)
+    return {
+        "fold": fold,
+        "n_images": int(valid.sum()),
+        "skipped_images": int((~valid).sum()),
+        "detection": iou_report(truth.boxes[held][valid], box["boxes"][valid]),
+        "landmarks": {"err_px_mean": float(err.mean()), "err_px_median": float(np.median(err))},
+        "init": pose_report(q_gt, t_gt, init["q"][valid], init["t"][valid]),
+        "refined": pose_report(q_gt, t_gt, ref["q"][valid], ref["t"][valid]),
+        "outliers_per_image": float((finite & ~ref["inliers"])[valid].sum(1).mean()),
+        "converged_rate": float(ref["converged"][valid].mean()),
+        "init_success_rate": float(init["success"][valid].mean()),
+    }
+
+
+def stage_score(fold, run_dir, truth, held, ds, points) -> dict:
+    metrics = fold_metrics(fold, run_dir, truth, held, ds, points)
+    atomic_write_json(run_dir / "metrics_scores.json", metrics)
+    return {"S_init": metrics["init"]["S"], "S": metrics["refined"]["S"]}
+
+
+def stage_report(fold, run_dir, truth, held, ds, points, rng_seed: int = 0) -> dict:
+    import json
+
+    metrics = json.loads((run_dir / "metrics_scores.json").read_text())
+    lmp, init, ref = (np.load(run_dir / f) for f in ("landmarks_pred.npz", "init.npz", "refined.npz"))
+    box = np.load(run_dir / "boxes.npz")
+    valid = lmp["valid"]
+    fig_dir = run_dir / "figures"
+    pick = np.random.default_rng(rng_seed).choice(np.flatnonzero(valid), min(MONTAGE_IMAGES, int(valid.sum())), replace=False)
+    uv_refined = np.asarray(project(jnp.asarray(ref["q"][pick]), jnp.asarray(ref["t"][pick]),
+                                    jnp.broadcast_to(jnp.asarray(points), (len(pick),) + points.shape), ds.camera))
+    det_tiles, pose_tiles = [], []
+    for k, j in enumerate(pick):
+        image = ds.load_image(int(held[j]))
+        det_tiles.append(figures.draw_detection(image, box["boxes"][j], lmp["uv"][j], truth.boxes[held[j]], truth.uv[held[j]]))
+        pose_tiles.append(figures.draw_wireframe(image, uv_refined[k]))
+    figures.write_png(fig_dir / "detections.png", figures.montage(det_tiles))
+    figures.write_png(fig_dir / "poses.png", figures.montage(pose_tiles))
+    figures.error_histograms(
+        {
+            "RANSAC init": _reprojection_errors(lmp["uv"][valid], points, init["q"][valid], init["t"][valid], ds.camera),
+            "SA-LMPE": _reprojection_errors(lmp["uv"][valid], points, ref["q"][valid], ref["t"][valid], ds.camera),
+        },
+        fig_dir / "reprojection_errors.png",
+    )
+    q_gt, t_gt = ds.q[held][valid], ds.t[held][valid]
+    rounds = [pose_report(q_gt, t_gt, init["q"][valid], init["t"][valid])]
+    rounds += [pose_report(q_gt, t_gt, ref["round_q"][valid, r], ref["round_t"][valid, r]) for r in range(ref["round_q"].shape[1])]
+    figures.scores_over_rounds({k: [r[k] for r in rounds] for k in ("S_R", "S_T", "S")}, fig_dir / "scores_over_rounds.png")
+    metrics["scores_over_rounds"] = {k: [r[k] for r in rounds] for k in ("S_R", "S_T", "S")}
+    return metrics
+
+
+def write_report(run_dir: Path, metrics: dict, title: str) -> None:
+    figs = "\n\n".join(
+        f"![{name}](figures/{name}.png)" for name in ("detections", "poses", "reprojection_errors", "scores_over_rounds")
+        if (run_dir / "figures" / f"{name}.png").exists()
+    )
+    text = "\n\n".join(
+        [
+            f"# {title}",
+            f"{metrics['n_images']} held-out images ({metrics.get('skipped_images', 0)} unreadable, skipped).",
+            tables.table1(metrics),
+            tables.landmark_line(metrics),
+            "## Figures",
+            figs,
+            "## Time per stage",
+            tables.timings_table(metrics["timings_s"]),
+        ]
+    )
+    atomic_write_text(run_dir / "report.md", text + "\n")
+
+
+# --- one fold, all folds ----------------------------------------------------------------------
+
+
+def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True) -> dict:
+    check_config(cfg, fold)
+    cfg = dataclasses.replace(
+        cfg,
+        train=dataclasses.replace(cfg.train, fold=fold),
+        detector=dataclasses.replace(cfg.detector, train=dataclasses.replace(cfg.detector.train, fold=fold)),
+    )
+    run_dir.mkdir(parents=True, exist_ok=True)
+    _check_run_config(cfg, run_dir)
+    runner = StageRunner(run_dir, STAGES)
+    runner.run("data", lambda: stage_data(cfg))
+    ds = open_split(cfg.data.root, "train", scale=cfg.data.scale, skip_bad=cfg.data.skip_bad)
+    train_idx, held = fold_indices(len(ds), fold, cfg.data.n_folds)
+    runner.run("landmarks", lambda: stage_landmarks(cfg, ds, run_dir))
+    points = np.asarray(read_landmarks(run_dir / "landmarks.json").points)
+    runner.run("ground_truth", lambda: stage_ground_truth(ds, points, cfg, run_dir))
+    truth = load_truth(run_dir)
+    runner.run("detector", lambda: stage_detector(cfg, ds, truth, train_idx, held, run_dir, progress))
+    runner.run("landmark_net", lambda: stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir, progress))
+    runner.run("init", lambda: stage_init(cfg, ds, points, run_dir))
+    runner.run("refine", lambda: stage_refine(cfg, ds, points, run_dir))
+    runner.run("score", lambda: stage_score(fold, run_dir, truth, held, ds, points))
+    metrics = runner.run("report", lambda: stage_report(fold, run_dir, truth, held, ds, points))
+    metrics["timings_s"] = runner.timings()
+    write_report(run_dir, metrics, f"jaxpose cross-validation, fold {fold}")
+    atomic_write_json(run_dir / "metrics.json", metrics)
+    return metrics
+
+
+def _check_run_config(cfg: Config, run_dir: Path) -> None:
+    """A run folder belongs to one config: continuing it under another is refused."""
+    import json
+
+    path = run_dir / "config.json"
+    current = config_to_dict(cfg)
+    if not path.exists():
+        atomic_write_json(path, current)
+        return
+    saved = json.loads(path.read_text())
+    from jaxpose.train.checkpoint import config_differences
+
+    diff = config_differences(saved, json.loads(json.dumps(current)))
+    if diff:
+        raise JaxposeInputError(f"{run_dir} was run with another config ({', '.join(diff)}); use another --out")
+
+
+def run_all(cfg: Config, run_dir: Path, progress: bool = True) -> dict:
+    per_fold = [run_fold(cfg, f, run_dir / f"fold{f}", progress) for f in range(1, cfg.data.n_folds + 1)]
+    n = np.array([m["n_images"] for m in per_fold], float)
+
+    def pooled(section: str, key: str):
+        vals = np.array([m[section][key] for m in per_fold], float)
+        return (n[:, None] * vals if vals.ndim == 2 else n * vals).sum(0) / n.sum()
+
+    agg = {
+        "folds": len(per_fold),
+        "n_images": int(n.sum()),
+        "per_fold": per_fold,
+        # Means pool the folds' images; medians are the folds' medians averaged.
+        **{
+            sec: {k: (pooled(sec, k).tolist() if isinstance(per_fold[0][sec][k], list) else float(pooled(sec, k)))
+                  for k, v in per_fold[0][sec].items() if isinstance(v, (int, float, list))}
+            for sec in ("detection", "landmarks", "init", "refined")
+        },
+        "outliers_per_image": float((n * [m["outliers_per_image"] for m in per_fold]).sum() / n.sum()),
+        "timings_s": {k: float(sum(m["timings_s"][k] for m in per_fold)) for k in per_fold[0]["timings_s"]},
+    }
+    write_report(run_dir, agg, f"jaxpose {len(per_fold)}-fold cross-validation")
+    atomic_write_json(run_dir / "metrics.json", agg)
+    return agg
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_config_arguments(parser)
+    parser.set_defaults(config=str(QUICK_CONFIG))
+    parser.add_argument("--fold", default="1", help="held-out fold, 1..data.n_folds, or 'all'")
+    parser.add_argument("--out", default="runs/quick", help="run folder")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    jax.config.update("jax_enable_x64", True)
+
+    def job() -> dict:
+        cfg = load_config(args.config, args.overrides)
+        if args.fold == "all":
+            return run_all(cfg, Path(args.out), not args.no_progress)
+        try:
+            fold = int(args.fold)
+        except ValueError:
+            raise JaxposeInputError(f"--fold {args.fold!r}: expected a fold number or 'all'") from None
+        return run_fold(cfg, fold, Path(args.out), not args.no_progress)
+
+    return run_and_report(job)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,67 @@
+"""The report's tables: the paper's Table 1 for a fold, next to the paper's CV on real SPEED."""
+
+from __future__ import annotations
+
+# Chen et al. 2019, 6-fold CV on the SPEED training set (Table 1 and §4).
+PAPER_CV = {
+    "iou_mean": 0.9534,
+    "iou_median": 0.9634,
+    "E_R_deg_mean": 0.7277,
+    "E_R_deg_median": 0.5214,
+    "E_T_m_mean": 0.0359,
+    "E_T_m_median": 0.0147,
+    "t_abs_m_mean": [0.0040, 0.0040, 0.0346],
+    "t_abs_m_median": [0.0031, 0.0030, 0.0134],
+    "S_init": 0.0167,
+    "S": 0.0117,
+    "outliers_per_image": 0.7,
+}
+
+
+def _f(x, digits: int = 4) -> str:
+    if isinstance(x, (list, tuple)):
+        return "[" + ", ".join(_f(v, digits) for v in x) + "]"
+    if x is None:
+        return "–"
+    return f"{x:.{digits}f}"
+
+
+def table1(metrics: dict) -> str:
+    """Markdown: the paper's Table 1 rows for this fold (RANSAC init and SA-LMPE) and the
+    paper's CV numbers on real SPEED."""
+    det, init, ref = metrics["detection"], metrics["init"], metrics["refined"]
+    rows = [
+        ("Mean IoU", det["iou_mean"], det["iou_mean"], PAPER_CV["iou_mean"]),
+        ("Median IoU", det["iou_median"], det["iou_median"], PAPER_CV["iou_median"]),
+        ("Mean E_R (deg)", init["E_R_deg_mean"], ref["E_R_deg_mean"], PAPER_CV["E_R_deg_mean"]),
+        ("Median E_R (deg)", init["E_R_deg_median"], ref["E_R_deg_median"], PAPER_CV["E_R_deg_median"]),
+        ("Mean E_T (m)", init["E_T_m_mean"], ref["E_T_m_mean"], PAPER_CV["E_T_m_mean"]),
+        ("Median E_T (m)", init["E_T_m_median"], ref["E_T_m_median"], PAPER_CV["E_T_m_median"]),
+        ("Mean abs(t* - t) (m)", init["t_abs_m_mean"], ref["t_abs_m_mean"], PAPER_CV["t_abs_m_mean"]),
+        ("Median abs(t* - t) (m)", init["t_abs_m_median"], ref["t_abs_m_median"], PAPER_CV["t_abs_m_median"]),
+        ("S_R", init["S_R"], ref["S_R"], None),
+        ("S_T", init["S_T"], ref["S_T"], None),
+        ("S (KPEC)", init["S"], ref["S"], PAPER_CV["S"]),
+        ("Outliers removed per image", None, metrics["outliers_per_image"], PAPER_CV["outliers_per_image"]),
+    ]
+    lines = [
+        "| metric | RANSAC init | SA-LMPE | paper, CV on real SPEED |",
+        "| --- | --- | --- | --- |",
+    ]
+    for name, a, b, paper in rows:
+        lines.append(f"| {name} | {_f(a)} | {_f(b)} | {_f(paper)} |")
+    lines.append("")
+    lines.append(f"The paper's S before SA-LMPE was {PAPER_CV['S_init']}.")
+    return "\n".join(lines)
+
+
+def landmark_line(metrics: dict) -> str:
+    lm = metrics["landmarks"]
+    return f"Landmark error on the held-out fold: mean {lm['err_px_mean']:.2f} px, median {lm['err_px_median']:.2f} px."
+
+
+def timings_table(timings: dict[str, float]) -> str:
+    lines = ["| stage | seconds |", "| --- | --- |"]
+    lines += [f"| {k} | {v:.1f} |" for k, v in timings.items()]
+    lines.append(f"| total | {sum(timings.values()):.1f} |")
+    return "\n".join(lines)

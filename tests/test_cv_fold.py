@@ -1,0 +1,130 @@
+"""experiments.cv_fold end to end on a tiny config: every stage, the report, resume after a kill."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from experiments import cv_fold
+from jaxpose.errors import JaxposeInputError
+
+TINY_NET = "{width: 8, stage1_planes: 8, stage1_blocks: 1, stage_modules: [1, 1], stage_blocks: [1, 1], head: quarter}"
+TINY_TRAIN = "{epochs: 1, batch_size: 4, lr_step_epochs: [], workers: 2, checkpoint_every: 100}"
+
+
+def tiny_args(tmp_path, root):
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(
+        "\n".join(
+            [
+                f"data: {{root: {root}, n_folds: 6}}",
+                "synthetic: {n: 40, seed: 2, scale: 0.1}",
+                f"model: {TINY_NET}",
+                "heatmaps: {input_size: 64}",
+                f"train: {TINY_TRAIN}",
+                f"detector: {{input_size: 64, model: {TINY_NET}, train: {TINY_TRAIN}}}",
+                "pose: {max_lm_steps: 3}",
+            ]
+        )
+    )
+    return ["--config", str(cfg), "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def killed_then_resumed(tmp_path_factory):
+    """A run killed in the init stage (after both networks trained), then run again; one
+    held-out image is unreadable."""
+    from jaxpose.data import fold_indices
+    from jaxpose.data.synthetic import write_dataset
+
+    tmp = tmp_path_factory.mktemp("cv")
+    write_dataset(tmp / "synthetic", n=40, seed=2, scale=0.1, progress=False)
+    _, held = fold_indices(32, 2)
+    (tmp / "synthetic" / "images" / "train" / f"img{held[1] + 1:06d}.jpg").write_bytes(b"corrupt")
+    args = tiny_args(tmp, tmp / "synthetic") + ["--fold", "2", "--out", str(tmp / "run")]
+    original = cv_fold.stage_init
+
+    def killed(*a, **k):
+        raise KeyboardInterrupt("killed")
+
+    cv_fold.stage_init = killed
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            cv_fold.main(args)
+    finally:
+        cv_fold.stage_init = original
+    stages_after_kill = json.loads((tmp / "run" / "stages.json").read_text())
+    ckpt_files = sorted(p.stat().st_mtime_ns for p in (tmp / "run" / "detector").rglob("*") if p.is_file())
+    return tmp, args, stages_after_kill, ckpt_files
+
+
+def test_resumes_at_the_stage_it_reached(killed_then_resumed, capsys):
+    tmp, args, stages_after_kill, ckpt_files = killed_then_resumed
+    assert list(stages_after_kill) == ["data", "landmarks", "ground_truth", "detector", "landmark_net"]
+    assert cv_fold.main(args) == 0
+    out = capsys.readouterr().out
+    for stage in stages_after_kill:
+        assert f"{stage}: done earlier" in out
+    assert "init: done earlier" not in out
+    # The trained detector was not touched again.
+    assert sorted(p.stat().st_mtime_ns for p in (tmp / "run" / "detector").rglob("*") if p.is_file()) == ckpt_files
+    metrics = json.loads(out.strip().splitlines()[-1])
+    assert metrics == json.loads((tmp / "run" / "metrics.json").read_text())
+
+
+def test_metrics_report_and_figures(killed_then_resumed):
+    tmp, args, _, _ = killed_then_resumed
+    if not (tmp / "run" / "metrics.json").exists():
+        assert cv_fold.main(args) == 0
+    m = json.loads((tmp / "run" / "metrics.json").read_text())
+    # 32 training images: a sixth of each half is 6, less the unreadable one.
+    assert m["fold"] == 2 and m["n_images"] == 5 and m["skipped_images"] == 1
+    for key in ("iou_mean", "iou_median"):
+        assert 0.0 <= m["detection"][key] <= 1.0
+    assert m["landmarks"]["err_px_median"] > 0
+    for section in ("init", "refined"):
+        for key in ("S", "S_R", "S_T", "E_R_deg_mean", "E_R_deg_median", "E_T_m_mean", "E_T_m_median"):
+            assert np.isfinite(m[section][key]), (section, key)
+        assert len(m[section]["t_abs_m_mean"]) == 3 and len(m[section]["t_abs_m_median"]) == 3
+    assert m["outliers_per_image"] >= 0
+    assert set(m["timings_s"]) == set(cv_fold.STAGES)
+    assert len(m["scores_over_rounds"]["S"]) == 1 + 10  # the initial pose, then each round
+    report = (tmp / "run" / "report.md").read_text()
+    assert "| Mean E_R (deg) |" in report and "paper, CV on real SPEED" in report
+    assert "(1 unreadable, skipped)" in report
+    for name in ("detections", "poses", "reprojection_errors", "scores_over_rounds"):
+        image = cv2.imread(str(tmp / "run" / "figures" / f"{name}.png"))
+        assert image is not None and image.size > 0 and image.std() > 0, name
+        assert f"figures/{name}.png" in report
+
+
+def test_refined_poses_score_against_the_labels(killed_then_resumed):
+    """metrics.json's refined S is the score of the poses in refined.npz (not a copy of init)."""
+    tmp, _, _, _ = killed_then_resumed
+    from jaxpose.data import fold_indices, open_split
+    from jaxpose.metrics import pose_report
+
+    ds = open_split(tmp / "synthetic", "train")
+    _, held = fold_indices(len(ds), 2)
+    ref = np.load(tmp / "run" / "refined.npz")
+    valid = np.load(tmp / "run" / "landmarks_pred.npz")["valid"]
+    m = json.loads((tmp / "run" / "metrics.json").read_text())
+    got = pose_report(ds.q[held][valid], ds.t[held][valid], ref["q"][valid], ref["t"][valid])
+    assert got["S"] == pytest.approx(m["refined"]["S"])
+
+
+@pytest.mark.parametrize("fold", ["0", "7", "x"])
+def test_bad_fold_is_an_error_before_anything_runs(tmp_path, fold, capsys):
+    args = tiny_args(tmp_path, tmp_path / "synthetic") + ["--fold", fold, "--out", str(tmp_path / "run")]
+    assert cv_fold.main(args) == 2
+    assert "--fold" in capsys.readouterr().err
+    assert not (tmp_path / "synthetic").exists()
+
+
+def test_missing_annotations_stop_before_training(tmp_path, capsys):
+    args = tiny_args(tmp_path, tmp_path / "synthetic") + ["--out", str(tmp_path / "run")]
+    assert cv_fold.main(args + ["--set", "landmarks.annotations=none.json"]) == 2
+    err = capsys.readouterr().err
+    assert "none.json: no landmark annotation file" in err
+    assert not (tmp_path / "run" / "detector").exists()
