@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import logging
 import sys
 import time
@@ -47,6 +48,7 @@ from jaxpose.metrics import iou_report, pose_report
 from jaxpose.pose import ransac_pnp, salmpe
 from jaxpose.report import figures, tables
 from jaxpose.stages import StageRunner
+from jaxpose.train.checkpoint import config_differences
 from jaxpose.train.loop import train
 from jaxpose.train.tasks import Truth, detector_task, ground_truth, landmark_task, predict_all
 
@@ -58,7 +60,6 @@ LANDMARK_SECTIONS = ("data", "landmarks", "model", "heatmaps", "train")
 MONTAGE_IMAGES = 8
 QUICK_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "quick.yaml"
 
-log = logging.getLogger("cv_fold")
 
 
 # --- checks before anything runs ------------------------------------------------------------
@@ -94,7 +95,7 @@ def stage_landmarks(cfg: Config, ds, run_dir: Path) -> dict:
     path = annotation_path(cfg)
     if not path.exists():
         raise JaxposeInputError(f"{path}: no landmark annotation file (landmarks.annotations)")
-    ann = read_annotations(path)
+    ann = read_annotations(path)  # clicks on the stored images: the native camera applies
     if len(ann.names) < 4:
         raise JaxposeInputError(f"{path}: {len(ann.names)} landmarks; PnP needs at least 4")
     index = {f: i for i, f in enumerate(ds.filenames)}
@@ -107,8 +108,6 @@ def stage_landmarks(cfg: Config, ds, run_dir: Path) -> dict:
         min_views=cfg.landmarks.min_views, min_ray_angle_deg=cfg.landmarks.min_ray_angle_deg,
         max_steps=cfg.landmarks.max_steps,
     )
-    if ds.scale != 1.0:  # the model is in metres: nothing to rescale
-        log.info("annotations are in native pixels; the images are read at scale %s", ds.scale)
     write_landmarks(run_dir / "landmarks.json", lm, annotations=str(path))
     return {"n_landmarks": len(lm.names), "rms_px_mean": float(np.mean(lm.rms_px))}
 
@@ -124,7 +123,7 @@ def load_truth(run_dir: Path) -> Truth:
         return Truth(uv=f["uv"], visible=f["visible"], boxes=f["boxes"])
 
 
-def _sections(cfg: Config, names: tuple[str, ...]) -> dict:
+def sections(cfg: Config, names: tuple[str, ...]) -> dict:
     full = config_to_dict(cfg)
     return {k: full[k] for k in names}
 
@@ -132,7 +131,7 @@ def _sections(cfg: Config, names: tuple[str, ...]) -> dict:
 def stage_detector(cfg, ds, truth, train_idx, held, run_dir: Path, progress: bool) -> dict:
     task = detector_task(ds, cfg, truth)
     run = cfg.detector.train
-    state = train(task, run, train_idx, run_dir / "detector", config=_sections(cfg, DETECTOR_SECTIONS),
+    state = train(task, run, train_idx, run_dir / "detector", config=sections(cfg, DETECTOR_SECTIONS),
                   resume=True, progress=progress)
     boxes, conf, valid = predict_all(task, cfg, state.variables, held, run.batch_size, run.workers)
     atomic_write(run_dir / "boxes.npz", lambda p: np.savez(p, boxes=boxes, confidence=conf, valid=valid))
@@ -143,7 +142,7 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
     with np.load(run_dir / "boxes.npz") as f:
         held_boxes, box_valid = f["boxes"], f["valid"]
     task = landmark_task(ds, points, cfg, truth)
-    state = train(task, cfg.train, train_idx, run_dir / "landmark_net", config=_sections(cfg, LANDMARK_SECTIONS),
+    state = train(task, cfg.train, train_idx, run_dir / "landmark_net", config=sections(cfg, LANDMARK_SECTIONS),
                   resume=True, progress=progress)
     boxes = np.array(truth.boxes, copy=True)
     boxes[held] = np.where(box_valid[:, None], held_boxes, truth.boxes[held])
@@ -182,7 +181,7 @@ def _reprojection_errors(uv, points, q, t, camera) -> np.ndarray:
     return np.linalg.norm(uv - np.asarray(project(jnp.asarray(q), jnp.asarray(t), X, camera)), axis=-1)
 
 
-def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, points) -> dict:
+def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds) -> dict:
     """metrics.json of a fold, and the per-image arrays behind it (for aggregation)."""
     box = np.load(run_dir / "boxes.npz")
     lmp = np.load(run_dir / "landmarks_pred.npz")
@@ -206,15 +205,13 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, p
     }
 
 
-def stage_score(fold, run_dir, truth, held, ds, points) -> dict:
-    metrics = fold_metrics(fold, run_dir, truth, held, ds, points)
+def stage_score(fold, run_dir, truth, held, ds) -> dict:
+    metrics = fold_metrics(fold, run_dir, truth, held, ds)
     atomic_write_json(run_dir / "metrics_scores.json", metrics)
     return {"S_init": metrics["init"]["S"], "S": metrics["refined"]["S"]}
 
 
-def stage_report(fold, run_dir, truth, held, ds, points, rng_seed: int = 0) -> dict:
-    import json
-
+def stage_report(run_dir, truth, held, ds, points, rng_seed: int = 0) -> dict:
     metrics = json.loads((run_dir / "metrics_scores.json").read_text())
     lmp, init, ref = (np.load(run_dir / f) for f in ("landmarks_pred.npz", "init.npz", "refined.npz"))
     box = np.load(run_dir / "boxes.npz")
@@ -289,8 +286,8 @@ def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True) -> di
     runner.run("landmark_net", lambda: stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir, progress))
     runner.run("init", lambda: stage_init(cfg, ds, points, run_dir))
     runner.run("refine", lambda: stage_refine(cfg, ds, points, run_dir))
-    runner.run("score", lambda: stage_score(fold, run_dir, truth, held, ds, points))
-    metrics = runner.run("report", lambda: stage_report(fold, run_dir, truth, held, ds, points))
+    runner.run("score", lambda: stage_score(fold, run_dir, truth, held, ds))
+    metrics = runner.run("report", lambda: stage_report(run_dir, truth, held, ds, points))
     metrics["timings_s"] = runner.timings()
     write_report(run_dir, metrics, f"jaxpose cross-validation, fold {fold}")
     atomic_write_json(run_dir / "metrics.json", metrics)
@@ -299,16 +296,12 @@ def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True) -> di
 
 def _check_run_config(cfg: Config, run_dir: Path) -> None:
     """A run folder belongs to one config: continuing it under another is refused."""
-    import json
-
     path = run_dir / "config.json"
     current = config_to_dict(cfg)
     if not path.exists():
         atomic_write_json(path, current)
         return
     saved = json.loads(path.read_text())
-    from jaxpose.train.checkpoint import config_differences
-
     diff = config_differences(saved, json.loads(json.dumps(current)))
     if diff:
         raise JaxposeInputError(f"{run_dir} was run with another config ({', '.join(diff)}); use another --out")

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from experiments import cv_fold
-from jaxpose.errors import JaxposeInputError
 
 TINY_NET = "{width: 8, stage1_planes: 8, stage1_blocks: 1, stage_modules: [1, 1], stage_blocks: [1, 1], head: quarter}"
 TINY_TRAIN = "{epochs: 1, batch_size: 4, lr_step_epochs: [], workers: 2, checkpoint_every: 100}"
@@ -128,3 +127,26 @@ def test_missing_annotations_stop_before_training(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "none.json: no landmark annotation file" in err
     assert not (tmp_path / "run" / "detector").exists()
+
+
+def test_predict_test_writes_and_scores_the_submission(killed_then_resumed):
+    from experiments import predict_test
+    from jaxpose.metrics import read_submission
+
+    tmp, args, _, _ = killed_then_resumed
+    if not (tmp / "run" / "metrics.json").exists():
+        assert cv_fold.main(args) == 0
+    assert predict_test.main(["--run", str(tmp / "run")]) == 0
+    rows = read_submission(tmp / "run" / "submission.csv")
+    test = json.loads((tmp / "synthetic" / "test.json").read_text())
+    assert list(rows) == [e["filename"] for e in test]
+    summary = json.loads((tmp / "run" / "submission.json").read_text())
+    assert summary["folds"] == 1 and summary["splits"]["test"]["n_images"] == len(test)
+    assert summary["scores"]["n_images"] == len(test) and np.isfinite(summary["scores"]["S"])
+
+
+def test_predict_test_needs_a_finished_run(tmp_path, capsys):
+    from experiments import predict_test
+
+    assert predict_test.main(["--run", str(tmp_path)]) == 2
+    assert "no finished cv_fold run" in capsys.readouterr().err

@@ -26,6 +26,7 @@ from jaxpose.metrics.boxes import box_iou
 from jaxpose.models import DETECTOR_OUTPUTS, build_hrnet, decode_boxes, detector_loss
 from jaxpose.config import Config
 from jaxpose.train.config import AugmentConfig, HeatmapConfig
+from jaxpose.train.ensemble import ensemble_heatmaps
 from jaxpose.train.loader import SampleFn, evaluation_batches
 
 
@@ -116,25 +117,31 @@ def detector_task(ds: PoseDataset, cfg: Config, truth: Truth) -> Task:
     return Task("detector", model, size, sample, loss, det.train.augment, truth)
 
 
-def predictor(task: Task, cfg: Config):
-    """jit(variables, images, affines) -> the task's prediction in full-image pixels."""
-    return _predictor(task.name, task.model, task.input_size, cfg.heatmaps, cfg.detector.radius)
+def predictor(task: Task, cfg: Config, ensemble: bool = False):
+    """jit(variables, images, affines) -> the task's prediction in full-image pixels. With
+    ``ensemble``, ``variables`` are stacked fold models whose outputs are averaged (§4.2)."""
+    return _predictor(task.name, task.model, task.input_size, cfg.heatmaps, cfg.detector.radius, ensemble)
 
 
 @functools.lru_cache(maxsize=8)
-def _predictor(name: str, model: nn.Module, input_size: int, hm: HeatmapConfig, radius: int):
+def _predictor(name: str, model: nn.Module, input_size: int, hm: HeatmapConfig, radius: int, ensemble: bool):
     """Cached on what the prediction depends on: crops from other boxes reuse the compilation."""
+
+    def forward(variables, images):
+        if ensemble:
+            return ensemble_heatmaps(model, variables, to_input(images))
+        return model.apply(variables, to_input(images), train=False)
+
     if name == "landmarks":
         decoder = make_decoder(hm.decoder, beta=hm.beta, radius=hm.radius, blur_sigma=hm.dark_blur_sigma)
 
         def predict(variables, images, affines):
-            out = model.apply(variables, to_input(images), train=False)
-            return decode_to_image(decoder, out, affines, input_size)
+            return decode_to_image(decoder, forward(variables, images), affines, input_size)
 
     else:
 
         def predict(variables, images, affines):
-            out = model.apply(variables, to_input(images), train=False)
+            out = forward(variables, images)
             boxes, conf = decode_boxes(out, input_size, radius)
             # Evaluation crops are not rotated, so the box stays axis-aligned in the image.
             corners = apply_affine(invert_affine(affines), boxes.reshape(-1, 2, 2))
@@ -143,10 +150,12 @@ def _predictor(name: str, model: nn.Module, input_size: int, hm: HeatmapConfig, 
     return jax.jit(predict)
 
 
-def predict_all(task: Task, cfg: Config, variables: dict, indices: np.ndarray, batch_size: int, workers: int):
+def predict_all(
+    task: Task, cfg: Config, variables: dict, indices: np.ndarray, batch_size: int, workers: int, ensemble: bool = False
+):
     """(predictions, confidences, valid) for ``indices``, un-augmented, in full-image pixels;
     ``valid`` is False for images that could not be read (their rows are meaningless)."""
-    predict = predictor(task, cfg)
+    predict = predictor(task, cfg, ensemble)
     preds, confs, valid = [], [], []
     for _, arrays in evaluation_batches(task.sample, indices, batch_size, workers):
         p, c = predict(variables, arrays["image"], arrays["affine"])

@@ -1,0 +1,141 @@
+"""Predict the test set with the fold models of a cross-validation run; write the submission.
+
+    python -m experiments.predict_test --run runs/quick [--out runs/quick/submission.csv]
+
+The fold models' outputs are averaged (paper §4.2: the six landmark nets' heatmaps, and
+likewise the detectors' maps) in one vmapped call, then decoded, initialised with RANSAC PnP
+and refined with SA-LMPE. Rows: ``test`` then ``real_test`` (SPEED), or ``lightbox`` then
+``sunlamp`` (SPEED+), each split only if present. When the synthetic set's held-out labels
+(``test_labels.json``) exist, the submission is scored with experiments.score.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments import cv_fold
+from experiments.cli import run_and_report
+from experiments.score import score
+from jaxpose.config import Config, build_config
+from jaxpose.data import detect_layout, fold_indices, open_split
+from jaxpose.errors import JaxposeInputError
+from jaxpose.io import atomic_write_json
+from jaxpose.landmarks import read_landmarks
+from jaxpose.metrics import write_submission
+from jaxpose.pose import ransac_pnp, salmpe
+from jaxpose.train.ensemble import stack_variables
+from jaxpose.train.loop import train
+from jaxpose.train.tasks import Truth, detector_task, landmark_task, predict_all
+
+TEST_SPLITS = {"speed": ("test", "real_test"), "speedplus": ("lightbox", "sunlamp")}
+HELD_OUT_LABELS = "test_labels.json"
+
+log = logging.getLogger("predict_test")
+
+
+def fold_dirs(run: Path) -> list[Path]:
+    """The folds of a ``--fold all`` run, or the single fold of a one-fold run."""
+    dirs = sorted(p for p in run.glob("fold*") if (p / "stages.json").exists())
+    dirs = dirs or ([run] if (run / "stages.json").exists() else [])
+    unfinished = [d for d in dirs if "landmark_net" not in json.loads((d / "stages.json").read_text())]
+    if not dirs or unfinished:
+        raise JaxposeInputError(
+            f"{run}: no finished cv_fold run here"
+            + (f" ({unfinished[0]} has not trained its landmark net)" if unfinished else "")
+        )
+    return dirs
+
+
+def fold_config(fold_dir: Path) -> Config:
+    return build_config(Config, json.loads((fold_dir / "config.json").read_text()), str(fold_dir / "config.json"))
+
+
+def trained_variables(cfg: Config, fold_dir: Path, train_ds, points: np.ndarray) -> tuple[dict, dict]:
+    """The fold's detector and landmark net, restored from their final checkpoints."""
+    train_idx, _ = fold_indices(len(train_ds), cfg.train.fold, cfg.data.n_folds)
+    truth = cv_fold.load_truth(fold_dir)
+    restore = dict(resume=True, progress=False)
+    det = train(detector_task(train_ds, cfg, truth), cfg.detector.train, train_idx, fold_dir / "detector",
+                config=cv_fold.sections(cfg, cv_fold.DETECTOR_SECTIONS), **restore)
+    lm = train(landmark_task(train_ds, points, cfg, truth), cfg.train, train_idx, fold_dir / "landmark_net",
+               config=cv_fold.sections(cfg, cv_fold.LANDMARK_SECTIONS), **restore)
+    return det.variables, lm.variables
+
+
+def no_labels(n: int, k: int, camera) -> Truth:
+    """Test images have no ground truth; the crop samplers only need arrays of the shapes."""
+    full = np.array([-0.5, -0.5, camera.width - 0.5, camera.height - 0.5])
+    return Truth(uv=np.zeros((n, k, 2)), visible=np.zeros((n, k), bool), boxes=np.tile(full, (n, 1)))
+
+
+def predict_split(cfg: Config, ds, points, det_vars, lm_vars) -> dict:
+    idx = np.arange(len(ds))
+    blank = no_labels(len(ds), len(points), ds.camera)
+    det = cfg.detector.train
+    boxes, _, box_ok = predict_all(detector_task(ds, cfg, blank), cfg, det_vars, idx, det.batch_size, det.workers, True)
+    task = landmark_task(ds, points, cfg, dataclasses.replace(blank, boxes=boxes), boxes=boxes)
+    uv, conf, ok = predict_all(task, cfg, lm_vars, idx, cfg.train.batch_size, cfg.train.workers, True)
+    init = ransac_pnp(uv, points, ds.camera.K, ds.camera.dist, conf, cfg.pose)
+    res = salmpe(jnp.asarray(uv), jnp.asarray(points), ds.camera, jnp.asarray(init.q), jnp.asarray(init.t),
+                 jnp.asarray(conf), config=cfg.pose)
+    return {"q": np.asarray(res.q), "t": np.asarray(res.t), "valid": ok & box_ok}
+
+
+def run(run_dir: Path, out: Path) -> dict:
+    dirs = fold_dirs(run_dir)
+    cfg = fold_config(dirs[0])
+    root = Path(cfg.data.root)
+    points = np.asarray(read_landmarks(dirs[0] / "landmarks.json").points)
+    train_ds = open_split(root, "train", scale=cfg.data.scale, skip_bad=cfg.data.skip_bad)
+    variables = [trained_variables(fold_config(d), d, train_ds, points) for d in dirs]
+    det_vars = stack_variables([v[0] for v in variables])
+    lm_vars = stack_variables([v[1] for v in variables])
+
+    names, qs, ts, summary = [], [], [], {"folds": len(dirs), "splits": {}}
+    for split in TEST_SPLITS[detect_layout(root)]:
+        try:
+            ds = open_split(root, split, scale=cfg.data.scale, skip_bad=cfg.data.skip_bad)
+        except JaxposeInputError as e:
+            log.info("no %s split: %s", split, e)
+            continue
+        pred = predict_split(cfg, ds, points, det_vars, lm_vars)
+        names += ds.filenames
+        qs.append(pred["q"])
+        ts.append(pred["t"])
+        bad = [ds.filenames[i] for i in np.flatnonzero(~pred["valid"])]
+        if bad:
+            log.warning("%d unreadable image(s) in %s get an uninformed pose, e.g. %s", len(bad), split, bad[0])
+        summary["splits"][split] = {"n_images": len(ds), "unreadable": len(bad)}
+    if not names:
+        raise JaxposeInputError(f"{root}: no test split ({', '.join(TEST_SPLITS[detect_layout(root)])})")
+    write_submission(out, names, np.concatenate(qs), np.concatenate(ts))
+    summary["submission"] = str(out)
+    labels = root / HELD_OUT_LABELS
+    if labels.exists():
+        summary["scores"] = score(str(labels), str(out))
+    atomic_write_json(out.with_suffix(".json"), summary)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--run", required=True, help="a cv_fold run folder (one fold, or --fold all)")
+    parser.add_argument("--out", default=None, help="submission CSV (default: <run>/submission.csv)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    jax.config.update("jax_enable_x64", True)
+    run_dir = Path(args.run)
+    return run_and_report(lambda: run(run_dir, Path(args.out) if args.out else run_dir / "submission.csv"))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
