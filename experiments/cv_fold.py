@@ -38,7 +38,7 @@ import numpy as np
 
 from experiments.cli import run_and_report
 from jaxpose.config import Config, add_config_arguments, config_to_dict, load_config
-from jaxpose.data import fold_indices, open_split
+from jaxpose.data import fold_indices, open_split, train_split
 from jaxpose.data.synthetic import write_dataset
 from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry import project
@@ -276,7 +276,7 @@ def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True) -> di
     _check_run_config(cfg, run_dir)
     runner = StageRunner(run_dir, STAGES)
     runner.run("data", lambda: stage_data(cfg))
-    ds = open_split(cfg.data.root, "train", scale=cfg.data.scale, skip_bad=cfg.data.skip_bad)
+    ds = open_split(cfg.data.root, train_split(cfg.data.root), scale=cfg.data.scale, skip_bad=cfg.data.skip_bad)
     train_idx, held = fold_indices(len(ds), fold, cfg.data.n_folds)
     runner.run("landmarks", lambda: stage_landmarks(cfg, ds, run_dir))
     points = np.asarray(read_landmarks(run_dir / "landmarks.json").points)

@@ -26,7 +26,7 @@ from experiments import cv_fold
 from experiments.cli import run_and_report
 from experiments.score import score
 from jaxpose.config import Config, build_config
-from jaxpose.data import detect_layout, fold_indices, open_split
+from jaxpose.data import detect_layout, fold_indices, open_split, train_split
 from jaxpose.errors import JaxposeInputError
 from jaxpose.io import atomic_write_json
 from jaxpose.landmarks import read_landmarks
@@ -95,7 +95,7 @@ def run(run_dir: Path, out: Path) -> dict:
     cfg = fold_config(dirs[0])
     root = Path(cfg.data.root)
     points = np.asarray(read_landmarks(dirs[0] / "landmarks.json").points)
-    train_ds = open_split(root, "train", scale=cfg.data.scale, skip_bad=cfg.data.skip_bad)
+    train_ds = open_split(root, train_split(root), scale=cfg.data.scale, skip_bad=cfg.data.skip_bad)
     variables = [trained_variables(fold_config(d), d, train_ds, points) for d in dirs]
     det_vars = stack_variables([v[0] for v in variables])
     lm_vars = stack_variables([v[1] for v in variables])

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxpose.config import add_config_arguments, config_to_dict, load_config
-from jaxpose.data import fold_indices, open_split
+from jaxpose.data import fold_indices, open_split, train_split
 from jaxpose.data.tango import TANGO_LANDMARKS
 from jaxpose.errors import JaxposeInputError
 from jaxpose.io import atomic_write_json
@@ -51,7 +51,7 @@ def setup(args: argparse.Namespace):
         raise JaxposeInputError(
             f"{root}: no dataset; generate one with python -m experiments.make_synthetic --out {root}"
         )
-    ds = open_split(root, "train", scale=cfg.data.scale, skip_bad=cfg.data.skip_bad)
+    ds = open_split(root, train_split(root), scale=cfg.data.scale, skip_bad=cfg.data.skip_bad)
     points = TANGO_LANDMARKS if args.landmarks is None else read_landmarks(args.landmarks).points
     points = np.asarray(points, np.float64)
     truth = ground_truth(ds, points, cfg.landmarks.margin)

@@ -20,7 +20,7 @@ import numpy as np
 
 from experiments.cli import run_and_report
 from jaxpose.config import add_config_arguments, load_config
-from jaxpose.data import open_split
+from jaxpose.data import open_split, train_split
 from jaxpose.errors import JaxposeInputError
 from jaxpose.landmarks import read_annotations, triangulate, write_landmarks
 
@@ -29,7 +29,7 @@ def run(cfg, out: Path) -> dict:
     root = Path(cfg.data.root)
     ann_path = Path(cfg.landmarks.annotations)
     ann_path = ann_path if ann_path.is_absolute() else root / ann_path
-    train = open_split(root, "train", skip_bad=cfg.data.skip_bad)
+    train = open_split(root, train_split(root), skip_bad=cfg.data.skip_bad)
     ann = read_annotations(ann_path)
     index = {f: i for i, f in enumerate(train.filenames)}
     unknown = [f for f in ann.filenames if f not in index]

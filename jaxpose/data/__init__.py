@@ -1,7 +1,7 @@
 """SPEED / SPEED+ readers, the synthetic SPEED-format set, folds and visibility."""
 
 from jaxpose.data.folds import fold_indices, in_frame
-from jaxpose.data.speed import Labels, PoseDataset, Sample, detect_layout, open_split, read_labels
+from jaxpose.data.speed import Labels, PoseDataset, Sample, detect_layout, open_split, read_labels, train_split
 
 __all__ = [
     "Labels",
@@ -12,4 +12,5 @@ __all__ = [
     "in_frame",
     "open_split",
     "read_labels",
+    "train_split",
 ]

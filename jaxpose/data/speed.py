@@ -228,6 +228,11 @@ def detect_layout(root: str | Path) -> str:
     )
 
 
+def train_split(root: str | Path) -> str:
+    """The labelled training split of a folder: ``train`` (SPEED) or ``synthetic/train`` (SPEED+)."""
+    return "train" if detect_layout(root) == "speed" else "synthetic/train"
+
+
 def _camera_for(root: Path, layout: str) -> Camera:
     cam_file = root / "camera.json"
     if cam_file.is_file():
