@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments import triangulate as triangulate_cli
 from experiments.cli import run_and_report
 from jaxpose.config import Config, add_config_arguments, config_to_dict, load_config
 from jaxpose.data import fold_indices, open_split, train_split
@@ -43,7 +44,7 @@ from jaxpose.data.synthetic import write_dataset
 from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry import project
 from jaxpose.io import atomic_write, atomic_write_json, atomic_write_text
-from jaxpose.landmarks import read_annotations, read_landmarks, triangulate, write_landmarks
+from jaxpose.landmarks import read_annotations, read_landmarks
 from jaxpose.metrics import iou_report, pose_report
 from jaxpose.pose import ransac_pnp, salmpe
 from jaxpose.report import figures, tables
@@ -74,11 +75,6 @@ def check_config(cfg: Config, fold: int) -> None:
             raise JaxposeInputError(f"{name} = {size}: HRNet's four branches need a multiple of 32")
 
 
-def annotation_path(cfg: Config) -> Path:
-    path = Path(cfg.landmarks.annotations)
-    return path if path.is_absolute() else Path(cfg.data.root) / path
-
-
 # --- stages -------------------------------------------------------------------------------
 
 
@@ -91,25 +87,14 @@ def stage_data(cfg: Config) -> dict:
     return {"generated": True, **summary}
 
 
-def stage_landmarks(cfg: Config, ds, run_dir: Path) -> dict:
-    path = annotation_path(cfg)
+def stage_landmarks(cfg: Config, run_dir: Path) -> dict:
+    path = triangulate_cli.annotation_path(cfg)
     if not path.exists():
         raise JaxposeInputError(f"{path}: no landmark annotation file (landmarks.annotations)")
-    ann = read_annotations(path)  # clicks on the stored images: the native camera applies
-    if len(ann.names) < 4:
-        raise JaxposeInputError(f"{path}: {len(ann.names)} landmarks; PnP needs at least 4")
-    index = {f: i for i, f in enumerate(ds.filenames)}
-    missing = [f for f in ann.filenames if f not in index]
-    if missing:
-        raise JaxposeInputError(f"{path}: annotated image {missing[0]!r} is not in the training labels")
-    rows = np.array([index[f] for f in ann.filenames])
-    lm = triangulate(
-        ann, ds.q[rows], ds.t[rows], ds.native_camera,
-        min_views=cfg.landmarks.min_views, min_ray_angle_deg=cfg.landmarks.min_ray_angle_deg,
-        max_steps=cfg.landmarks.max_steps,
-    )
-    write_landmarks(run_dir / "landmarks.json", lm, annotations=str(path))
-    return {"n_landmarks": len(lm.names), "rms_px_mean": float(np.mean(lm.rms_px))}
+    n = len(read_annotations(path).names)
+    if n < 4:
+        raise JaxposeInputError(f"{path}: {n} landmarks; PnP needs at least 4")
+    return triangulate_cli.run(cfg, run_dir / "landmarks.json")
 
 
 def stage_ground_truth(ds, points: np.ndarray, cfg: Config, run_dir: Path) -> dict:
@@ -278,7 +263,7 @@ def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True) -> di
     runner.run("data", lambda: stage_data(cfg))
     ds = open_split(cfg.data.root, train_split(cfg.data.root), scale=cfg.data.scale, skip_bad=cfg.data.skip_bad)
     train_idx, held = fold_indices(len(ds), fold, cfg.data.n_folds)
-    runner.run("landmarks", lambda: stage_landmarks(cfg, ds, run_dir))
+    runner.run("landmarks", lambda: stage_landmarks(cfg, run_dir))
     points = np.asarray(read_landmarks(run_dir / "landmarks.json").points)
     runner.run("ground_truth", lambda: stage_ground_truth(ds, points, cfg, run_dir))
     truth = load_truth(run_dir)

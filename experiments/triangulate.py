@@ -25,10 +25,15 @@ from jaxpose.errors import JaxposeInputError
 from jaxpose.landmarks import read_annotations, triangulate, write_landmarks
 
 
+def annotation_path(cfg) -> Path:
+    """``landmarks.annotations``, relative to ``data.root`` unless absolute."""
+    path = Path(cfg.landmarks.annotations)
+    return path if path.is_absolute() else Path(cfg.data.root) / path
+
+
 def run(cfg, out: Path) -> dict:
     root = Path(cfg.data.root)
-    ann_path = Path(cfg.landmarks.annotations)
-    ann_path = ann_path if ann_path.is_absolute() else root / ann_path
+    ann_path = annotation_path(cfg)
     train = open_split(root, train_split(root), skip_bad=cfg.data.skip_bad)
     ann = read_annotations(ann_path)
     index = {f: i for i, f in enumerate(train.filenames)}

@@ -8,6 +8,8 @@ import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
+from jaxpose.errors import JaxposeInputError
+
 
 def atomic_write(path: str | Path, write: Callable[[Path], None]) -> Path:
     """Call ``write(tmp)`` on a temporary path in the same folder, then rename it to ``path``.
@@ -39,3 +41,14 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
 
 def atomic_write_json(path: str | Path, obj: Any) -> Path:
     return atomic_write_text(path, json.dumps(obj, indent=1) + "\n")
+
+
+def read_json(path: str | Path, what: str) -> Any:
+    """Parsed JSON of ``path``; unreadable or malformed files are errors naming the file."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except OSError as e:
+        raise JaxposeInputError(f"{path}: cannot read {what} ({e})") from e
+    except json.JSONDecodeError as e:
+        raise JaxposeInputError(f"{path}: malformed JSON ({e})") from e

@@ -132,8 +132,8 @@ def test_rotvec_against_scipy():
     ],
 )
 def test_gradients_finite_at_special_points(fn, x0):
-    jac = jax.jacfwd(fn)(x0)
-    jac_r = jax.jacrev(fn)(x0)
+    jac = jax.jit(jax.jacfwd(fn))(x0)
+    jac_r = jax.jit(jax.jacrev(fn))(x0)
     assert np.all(np.isfinite(jac)) and np.all(np.isfinite(jac_r))
 
 

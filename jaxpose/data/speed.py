@@ -18,7 +18,6 @@ scaled to the requested image scale; images are read lazily as 8-bit grayscale.
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 from pathlib import Path
 
@@ -27,6 +26,7 @@ import numpy as np
 
 from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry import Camera
+from jaxpose.io import read_json
 
 log = logging.getLogger(__name__)
 
@@ -85,12 +85,7 @@ def read_labels(path: str | Path, *, labelled: bool, skip_bad: bool = False) -> 
     skipped (and listed in ``Labels.skipped``) instead of raising.
     """
     path = Path(path)
-    try:
-        raw = json.loads(path.read_text())
-    except OSError as e:
-        raise JaxposeInputError(f"{path}: cannot read label file ({e})") from e
-    except json.JSONDecodeError as e:
-        raise JaxposeInputError(f"{path}: malformed JSON ({e})") from e
+    raw = read_json(path, "label file")
     if not isinstance(raw, list):
         raise JaxposeInputError(f"{path}: expected a JSON list of entries, got {type(raw).__name__}")
     names, qs, ts, skipped = [], [], [], []

@@ -8,13 +8,13 @@ normalised coordinates, then K.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import jax
 import numpy as np
 
 from jaxpose.errors import JaxposeInputError
+from jaxpose.io import read_json
 
 SPEED_WIDTH, SPEED_HEIGHT = 1920, 1200
 SPEED_FOCAL_M = 0.0176
@@ -45,12 +45,7 @@ class Camera:
     def from_json(cls, path: str | Path) -> "Camera":
         """Read a SPEED+ ``camera.json`` (cameraMatrix, distCoeffs, Nu, Nv)."""
         path = Path(path)
-        try:
-            raw = json.loads(path.read_text())
-        except OSError as e:
-            raise JaxposeInputError(f"{path}: cannot read camera file ({e})") from e
-        except json.JSONDecodeError as e:
-            raise JaxposeInputError(f"{path}: malformed JSON ({e})") from e
+        raw = read_json(path, "camera file")
         if not isinstance(raw, dict):
             raise JaxposeInputError(f"{path}: expected a JSON object with the camera keys")
         for key in ("cameraMatrix", "Nu", "Nv"):

@@ -9,7 +9,6 @@ accounts for lens distortion, which the DLT ignores).
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 from pathlib import Path
 
@@ -21,7 +20,7 @@ from jaxtyping import Array, Bool, Float
 
 from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry import Camera, project, quat_to_rotmat
-from jaxpose.io import atomic_write_json
+from jaxpose.io import atomic_write_json, read_json
 
 log = logging.getLogger(__name__)
 
@@ -50,12 +49,7 @@ def read_annotations(path: str | Path) -> Annotations:
     """Read ``landmarks_2d.json``: ``{"landmark_names": [...], "annotations":
     [{"filename": ..., "points": [[u, v] | null, ...]}, ...]}``."""
     path = Path(path)
-    try:
-        raw = json.loads(path.read_text())
-    except OSError as e:
-        raise JaxposeInputError(f"{path}: cannot read annotation file ({e})") from e
-    except json.JSONDecodeError as e:
-        raise JaxposeInputError(f"{path}: malformed JSON ({e})") from e
+    raw = read_json(path, "annotation file")
     for key in ("landmark_names", "annotations"):
         if not isinstance(raw, dict) or key not in raw:
             raise JaxposeInputError(f"{path}: missing key {key!r}")
@@ -213,12 +207,7 @@ def write_landmarks(path: str | Path, lm: Landmarks, **extra) -> Path:
 
 def read_landmarks(path: str | Path) -> Landmarks:
     path = Path(path)
-    try:
-        raw = json.loads(path.read_text())
-    except OSError as e:
-        raise JaxposeInputError(f"{path}: cannot read landmark file ({e})") from e
-    except json.JSONDecodeError as e:
-        raise JaxposeInputError(f"{path}: malformed JSON ({e})") from e
+    raw = read_json(path, "landmark file")
     for key in ("names", "points_m"):
         if not isinstance(raw, dict) or key not in raw:
             raise JaxposeInputError(f"{path}: missing key {key!r}")
