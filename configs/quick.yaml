@@ -1,5 +1,5 @@
 # CPU default on the synthetic set (480x300, scale 0.25 when generated): one fold of the
-# detector and the landmark net in under 15 minutes on 2 cores.
+# detector and the landmark net on 2 cores (target 15 minutes; see README for what it reaches).
 data:
   root: data/synthetic
   scale: 1.0
@@ -20,20 +20,27 @@ model:
 heatmaps:
   input_size: 128
   margin: 1.25
-  sigma: 1.5
+  # sigma 3 / radius 6 with train.batch_size 8 and rotation p 0.3, measured together:
+  # 25.8 vs 27.9 px median after 5 epochs (sigma 1.5, radius 4, batch 16, p 0.6); 20 epochs
+  # of this config: 12.8 px median on fold 1 in 876 s (30 epochs of the old one: 13.6 px;
+  # measured with the loss x1000, to which Adam is invariant: 80 steps matched to 3 digits).
+  sigma: 3.0
   decoder: soft_argmax_window
-  radius: 4
+  radius: 6
 train:
   seed: 0
   fold: 1
-  epochs: 30
-  batch_size: 16
+  epochs: 20
+  batch_size: 8  # twice the updates per epoch
   lr: 0.002
-  lr_step_epochs: [22, 28]
-  checkpoint_every: 200
+  lr_step_epochs: [15, 19]
+  checkpoint_every: 400
   workers: 2
   prefetch: 4
   log_every: 20
+  augment:
+    rotation_prob: 0.3  # fewer rotated crops for the small net (measured together with sigma 3 / batch 8)
+    brightness: 0.05  # dark images (satellite pixels mostly 0.1-0.2): a -0.2 shift clips much of it to black
 detector:
   model:
     width: 8
