@@ -122,7 +122,7 @@ pose:
   gate_confidence: 0.8
   huber_scale: delta
   confidence_weighting: false
-  max_lm_steps: 5
+  max_lm_steps: 3
   rtol: 1.0e-08
   atol: 1.0e-08
   dtype: float64

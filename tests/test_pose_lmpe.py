@@ -1,16 +1,26 @@
 """LMPE pieces: the Huber rescaling is Ceres' HuberLoss, cheirality and masks in the residual,
-and one LMPE solve recovers an exact pose."""
+the closed-form Jacobian is autodiff's, the unrolled normal-equations solver is exact, and
+one LMPE solve recovers an exact pose."""
 
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import pytest
 
 from experiments.bench_refine import SPEED_K, make_fold
 from jaxpose.data.tango import TANGO_LANDMARKS
-from jaxpose.geometry import quat_to_rotmat
+from jaxpose.geometry import quat_to_rotmat, rotvec_to_rotmat
 from jaxpose.pose.config import RefineConfig
-from jaxpose.pose.lmpe import PENALTY_PX, Problem, huber_rescale, lmpe, robust_residuals
+from jaxpose.pose.lmpe import (
+    PENALTY_PX,
+    Problem,
+    huber_rescale,
+    lmpe,
+    reprojection,
+    robust_residuals,
+)
+from jaxpose.pose.normal_cholesky import NormalCholesky
 
 
 def ceres_huber_rho(s, a):
@@ -106,3 +116,66 @@ def test_unrolled_lmpe_gradients_match_finite_differences():
         fd = (f({**theta, name: theta[name] + h * v})[0] - f({**theta, name: theta[name] - h * v})[0]) / (2 * h)
         assert abs(float(fd)) > 1e-6, name
         np.testing.assert_allclose(float(jnp.sum(grads[name] * v)), float(fd), rtol=1e-3, err_msg=name)
+
+
+def _autodiff_residuals(y, args):
+    """robust_residuals rebuilt from the public pieces, differentiated by plain autodiff."""
+    problem, R_ref, a = args
+    r, front = reprojection(rotvec_to_rotmat(y[:3]) @ R_ref, y[3:], problem)
+    kept = problem.weight > 0
+    sqrt_w = jnp.sqrt(jnp.where(kept, problem.weight, 1.0))
+    e = huber_rescale(r[:, 0], r[:, 1], a)
+    return tuple(jnp.where(kept & ~front, PENALTY_PX, jnp.where(kept, sqrt_w * ei, 0.0)) for ei in e)
+
+
+# SPEED has no distortion: the distorted variant (~15 s) runs with -m slow.
+@pytest.mark.parametrize("dist", [None, pytest.param((-0.2, 0.05, 1e-3, -2e-3, 0.01), marks=pytest.mark.slow)])
+def test_closed_form_jacobian_is_autodiffs(dist):
+    """The custom JVP (closed-form Jacobian in y, autodiff for the data) against autodiff of the
+    same residual: first derivatives in y and in every input, and the second derivatives the
+    implicit and unrolled adjoints take, at a rotation away from omega = 0, with points in
+    both Huber zones, one excluded and one behind the camera."""
+    fold = make_fold(1, seed=3, noise_px=3.0)
+    rng = np.random.default_rng(0)
+    R_ref = quat_to_rotmat(jnp.asarray(fold["q_gt"][0]))
+    X = jnp.asarray(TANGO_LANDMARKS).at[4].set(-2 * fold["t_gt"][0, 2] * R_ref[2])  # at depth ~ -t_z
+    weight = jnp.asarray(rng.uniform(0.2, 1.5, 11)).at[2].set(0.0)
+    problem = Problem(jnp.asarray(fold["points2d"][0]), X, jnp.asarray(SPEED_K),
+                      None if dist is None else jnp.asarray(dist), weight)
+    args = (problem, R_ref, jnp.asarray(2.0))
+    y = jnp.concatenate([jnp.asarray(rng.normal(size=3) * 2e-4), jnp.asarray(fold["t_gt"][0]) * 1.0001])
+    r, front = reprojection(rotvec_to_rotmat(y[:3]) @ args[1], y[3:], problem)
+    s = np.sum(np.asarray(r) ** 2, 1)
+    assert not front[4] and np.any(s < 4.0) and np.any(s > 4.0)  # behind; both Huber zones
+
+    def close(a, b):
+        for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+            np.testing.assert_allclose(np.asarray(u), np.asarray(v), rtol=1e-10, atol=1e-10 * np.abs(v).max())
+
+    def derivatives(f):  # jitted: op-by-op dispatch of these nested derivatives takes a minute
+        loss = lambda y, args: 0.5 * sum(jnp.sum(e**2) for e in f(y, args))
+        # The second derivatives are what the adjoints take: d/d(y, data) of the gradient in y.
+        return jax.jit(lambda y, args: (
+            f(y, args),
+            jax.jacfwd(f, argnums=(0, 1))(y, args),
+            jax.jacrev(f, argnums=(0, 1))(y, args),
+            jax.jacfwd(jax.grad(loss), argnums=(0, 1))(y, args),
+        ))(y, args)
+
+    close(derivatives(robust_residuals), derivatives(_autodiff_residuals))
+
+
+def test_normal_cholesky_solves_and_differentiates_like_qr():
+    rng = np.random.default_rng(0)
+    A, b, c = (jnp.asarray(rng.normal(size=s)) for s in ((28, 6), (28,), (6,)))
+    np.testing.assert_allclose(lx.linear_solve(lx.MatrixLinearOperator(A), b, NormalCholesky()).value,
+                               np.linalg.lstsq(A, b, rcond=None)[0], atol=1e-13)
+    np.testing.assert_allclose(lx.linear_solve(lx.MatrixLinearOperator(A.T), c, NormalCholesky()).value,
+                               np.linalg.lstsq(A.T, c, rcond=None)[0], atol=1e-13)  # minimum norm
+
+    def f(A, b, solver):
+        return jnp.sum(jnp.sin(lx.linear_solve(lx.MatrixLinearOperator(A), b, solver).value))
+
+    for d in (jax.grad, jax.jacfwd):  # the transposed solve and the JVP
+        for u, v in zip(d(f, argnums=(0, 1))(A, b, NormalCholesky()), d(f, argnums=(0, 1))(A, b, lx.QR())):
+            np.testing.assert_allclose(u, v, atol=1e-13)

@@ -38,9 +38,12 @@ class RefineConfig:
     confidence_weighting: bool = False
     # Levenberg-Marquardt.
     # The batch runs as long as its slowest image, so each round's LM is bounded; later rounds
-    # continue from the earlier ones. (Tolerances much below 1e-8 are not met: at the
-    # minimum, float64 noise in the loss makes LM reject its steps until max_lm_steps.)
-    max_lm_steps: int = 5
+    # continue from the earlier ones. The time is linear in it. On the benchmark's 2000-image
+    # fold (bench_refine --steps-sweep) mean S at 3, 4 and 5 is within 0.5% of its value at 30
+    # (at 2: 1.4%), the worst image's pose 0.02 rad away; 3 is the fastest within 0.5%.
+    # (Tolerances much below 1e-8 are not met: at the minimum, float64 noise in the loss makes
+    # LM reject its steps until max_lm_steps.)
+    max_lm_steps: int = 3
     rtol: float = 1e-8
     atol: float = 1e-8
     dtype: Literal["float64", "float32"] = "float64"

@@ -14,7 +14,8 @@ quadratic zone and C^1 across ||r|| = a.
 
 Its Gauss-Newton matrix overstates the curvature of the linear zone, so LM converges only
 linearly there. A custom JVP with the true curvature is no way out: autodiff (both adjoints)
-would then differentiate that JVP instead of the loss, and the gradients would be wrong.
+would then differentiate that JVP instead of the loss, and the gradients would be wrong. (The
+custom JVP that `robust_residuals` has is its exact Jacobian in closed form, for speed.)
 
 Pose parameters: y = (omega, t) with R = exp(omega) R_ref, omega a rotation vector in the
 camera frame about the round's starting rotation R_ref: minimal and far from the rotation
@@ -27,12 +28,14 @@ rejects the step and shrinks. Depths are clamped before dividing, so the Jacobia
 
 from __future__ import annotations
 
+import functools
+import operator
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import optimistix as optx
+from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxpose.geometry import (
@@ -42,6 +45,7 @@ from jaxpose.geometry import (
     rotvec_to_rotmat,
 )
 from jaxpose.pose.config import RefineConfig
+from jaxpose.pose.normal_cholesky import NormalCholesky
 
 MIN_DEPTH = 1e-6
 PENALTY_PX = 1e6
@@ -71,9 +75,9 @@ def huber_factor(sq_norm: Float[Array, "*n"], a: Float[Array, ""]) -> Float[Arra
     return jnp.where(outer, jnp.sqrt(u * (2.0 - u)), 1.0)
 
 
-# The residual is written per coordinate, (n,) arrays rather than (n, 2) or (n, 3): its
-# Jacobian, formed at every LM step, is the bulk of the work, and XLA's CPU code for it is
-# several times faster without the tiny minor axes.
+# The residual is written per coordinate, (n,) arrays rather than (n, 2) or (n, 3), and so is
+# its Jacobian, entry by entry: XLA's CPU code for elementwise work over (batch, n) arrays is
+# several times faster than for tiny minor axes or batched tiny matrix products.
 
 
 def huber_rescale(ru: Float[Array, " n"], rv: Float[Array, " n"], a: Float[Array, ""]):
@@ -82,26 +86,63 @@ def huber_rescale(ru: Float[Array, " n"], rv: Float[Array, " n"], a: Float[Array
     return f * ru, f * rv
 
 
-def _residual_uv(R: Float[Array, "3 3"], t: Float[Array, 3], problem: Problem):
-    """(z - pi_T(x)) as u and v components, and whether each point is in front."""
-    X = problem.points3d
-    x, y, z = (X[:, 0] * R[i, 0] + X[:, 1] * R[i, 1] + X[:, 2] * R[i, 2] + t[i] for i in range(3))
-    front = z > MIN_DEPTH
-    z = jnp.where(front, z, 1.0)
-    xd, yd = x / z, y / z
-    if problem.dist is not None:
-        xd, yd = distort_xy(xd, yd, problem.dist)
+def _huber_jacobian(ru: Float[Array, " n"], rv: Float[Array, " n"], a: Float[Array, ""]):
+    """de/dr of `huber_rescale` as [[H00, H01], [H01, H11]]: f I + h r r^T with h = 2 f'(s).
+
+    Outside the quadratic zone f^2 = u (2 - u) with u = a / sqrt(s), so
+    2 f f' = (2 - 2 u) du/ds = -u (1 - u) / s and h = -u (1 - u) / (s f); inside, h = 0."""
+    s = ru * ru + rv * rv
+    outer = s > a * a
+    s_safe = jnp.where(outer, s, a * a)
+    u = a / jnp.sqrt(s_safe)
+    f = jnp.where(outer, jnp.sqrt(u * (2.0 - u)), 1.0)
+    h = jnp.where(outer, -u * (1.0 - u) / (s_safe * f), 0.0)
+    return f, [[f + h * ru * ru, h * ru * rv], [h * ru * rv, f + h * rv * rv]]
+
+
+def _matmul(A: list[list], B: list[list]) -> list[list]:
+    """Product of small matrices held entry by entry (each entry an array over the points)."""
+    return [[functools.reduce(operator.add, (a * b for a, b in zip(row, col))) for col in zip(*B)] for row in A]
+
+
+def _rotate(R: Float[Array, "3 3"], X: Float[Array, "n 3"]) -> list:
+    """R X as its x, y and z components."""
+    return [X[:, 0] * R[i, 0] + X[:, 1] * R[i, 1] + X[:, 2] * R[i, 2] for i in range(3)]
+
+
+def _camera_points(R: Float[Array, "3 3"], t: Float[Array, 3], X: Float[Array, "n 3"]) -> list:
+    return [p + t[i] for i, p in enumerate(_rotate(R, X))]
+
+
+def _residual_uv(P: list, problem: Problem):
+    """(z - pi(P)) as u and v components, whether each point is in front, the (clamped)
+    depth d, and d * d(ru, rv)/dP as a 2 x 3 matrix entry by entry (dead code where unused)."""
+    front = P[2] > MIN_DEPTH
+    depth = jnp.where(front, P[2], 1.0)
+    xn, yn = P[0] / depth, P[1] / depth
     K = problem.K
+    # A = d(pixels)/d(xn, yn) = K[:2, :2] D, D the Jacobian of the distortion (by autodiff:
+    # two tangents through a polynomial of two variables, exact).
+    if problem.dist is None:
+        xd, yd, D = xn, yn, [[1.0, 0.0], [0.0, 1.0]]
+    else:
+        one = jnp.ones_like(xn)
+        (xd, yd), (dxd_dx, dyd_dx) = jax.jvp(lambda x: distort_xy(x, yn, problem.dist), (xn,), (one,))
+        _, (dxd_dy, dyd_dy) = jax.jvp(lambda y: distort_xy(xn, y, problem.dist), (yn,), (one,))
+        D = [[dxd_dx, dxd_dy], [dyd_dx, dyd_dy]]
     ru = problem.points2d[:, 0] - (K[0, 0] * xd + K[0, 1] * yd + K[0, 2])
     rv = problem.points2d[:, 1] - (K[1, 1] * yd + K[1, 2])
-    return ru, rv, front
+    A = _matmul([[K[0, 0], K[0, 1]], [0.0, K[1, 1]]], D)
+    # d(xn, yn)/dP = [[1, 0, -xn], [0, 1, -yn]] / d; r = z - pixels.
+    depth_dr_dP = [[-A[i][0], -A[i][1], A[i][0] * xn + A[i][1] * yn] for i in range(2)]
+    return ru, rv, front, depth, depth_dr_dP
 
 
 def reprojection(
     R: Float[Array, "3 3"], t: Float[Array, 3], problem: Problem
 ) -> tuple[Float[Array, "n 2"], Bool[Array, " n"]]:
     """Pixel residuals z_i - pi_T(x_i) and whether each point is in front of the camera."""
-    ru, rv, front = _residual_uv(R, t, problem)
+    ru, rv, front, _, _ = _residual_uv(_camera_points(R, t, problem.points3d), problem)
     return jnp.stack([ru, rv], axis=-1), front
 
 
@@ -109,15 +150,62 @@ def _pose(y: Float[Array, 6], R_ref: Float[Array, "3 3"]):
     return rotvec_to_rotmat(y[:3]) @ R_ref, y[3:]
 
 
-def robust_residuals(y: Float[Array, 6], args) -> tuple[Float[Array, " n"], Float[Array, " n"]]:
+def _residuals_and_jacobian(y: Float[Array, 6], args):
+    """The robust residuals (eu, ev) and their Jacobian in y, each a list of 6 (n,) columns.
+
+    Closed form through the chain y -> P = exp(omega) R_ref X + t -> r -> e, exact (so the
+    adjoints, which differentiate it again, stay exact); only dR/domega, a 3 x 3 x 3 array per
+    image, is by autodiff of Rodrigues' formula."""
     problem, R_ref, a = args
-    ru, rv, front = _residual_uv(*_pose(y, R_ref), problem)
+    rotation = lambda w: rotvec_to_rotmat(w) @ R_ref
+    R, t = rotation(y[:3]), y[3:]
+    dR = jax.jacfwd(rotation)(y[:3])  # dR[i, j, k] = dR_ij / domega_k
+    X = problem.points3d
+    ru, rv, front, depth, depth_dr_dP = _residual_uv(_camera_points(R, t, X), problem)
     kept = problem.weight > 0
     sqrt_w = jnp.sqrt(jnp.where(kept, problem.weight, 1.0))
-    eu, ev = huber_rescale(ru, rv, a)
+    f, de_dr = _huber_jacobian(ru, rv, a)
     behind = kept & ~front
     penalty = jnp.asarray(PENALTY_PX, ru.dtype)
-    return tuple(jnp.where(behind, penalty, jnp.where(kept, sqrt_w * e, 0.0)) for e in (eu, ev))
+    e = tuple(jnp.where(behind, penalty, jnp.where(kept, sqrt_w * f * r, 0.0)) for r in (ru, rv))
+    # Rows of points that are excluded or carry the (constant) penalty are 0.
+    row_scale = jnp.where(kept & front, sqrt_w, 0.0)
+    depth_de_dP = [[row_scale * d for d in row] for row in _matmul(de_dr, depth_dr_dP)]
+    dP_domega = [_rotate(dR[:, :, k], X) for k in range(3)]
+    depth_de_domega = _matmul(depth_de_dP, [list(col) for col in zip(*dP_domega)])
+    # Each entry ends in the division by the depth on purpose: XLA:CPU duplicates cheap
+    # elementwise producers into every consumer, and J has ~30 in an LM step (the trust
+    # region's selects, the carried states, the normal matrix), which recomputed the whole
+    # chain each time; it does not duplicate a division, so J is formed once.
+    return e, tuple([d / depth for d in depth_de_domega[i] + depth_de_dP[i]] for i in range(2))
+
+
+@jax.custom_jvp
+def robust_residuals(y: Float[Array, 6], args) -> tuple[Float[Array, " n"], Float[Array, " n"]]:
+    """The per-coordinate residuals e that LM squares (module docstring), with the closed-form
+    Jacobian as its JVP: LM linearises it at every step, and that Jacobian, formed by
+    autodiff with 6 tangents through every per-point operation, was the bulk of the work."""
+    return _residuals_and_jacobian(y, args)[0]
+
+
+@functools.partial(robust_residuals.defjvp, symbolic_zeros=True)
+def _robust_residuals_jvp(primals, tangents):
+    y, args = primals
+    y_dot, args_dot = tangents
+    e, J = _residuals_and_jacobian(y, args)
+    if isinstance(y_dot, SymbolicZero):
+        e_dot = [jnp.zeros_like(ei) for ei in e]
+    else:
+        e_dot = [functools.reduce(operator.add, (Jk * y_dot[k] for k, Jk in enumerate(Ji))) for Ji in J]
+    # Tangents of the data (points, K, weights, R_ref, a) come only from the adjoints: autodiff.
+    leaves, treedef = jax.tree.flatten(args_dot, is_leaf=lambda x: isinstance(x, SymbolicZero))
+    if not all(isinstance(leaf, SymbolicZero) for leaf in leaves):
+        leaves = [jnp.zeros(x.shape, x.dtype) if isinstance(x, SymbolicZero) else x for x in leaves]
+        _, e_dot_args = jax.jvp(
+            lambda args: _residuals_and_jacobian(y, args)[0], (args,), (jax.tree.unflatten(treedef, leaves),)
+        )
+        e_dot = [u + v for u, v in zip(e_dot, e_dot_args)]
+    return e, tuple(e_dot)
 
 
 def _tolerances(config: RefineConfig, dtype) -> tuple[float, float]:
@@ -131,9 +219,10 @@ def solve_round(
 ) -> tuple[Float[Array, "3 3"], Float[Array, 3], Bool[Array, ""], Int[Array, ""]]:
     """One LMPE solve from (R0, t0) with Huber scale ``a``: (R, t, converged, LM steps)."""
     rtol, atol = _tolerances(config, t0.dtype)
-    # Normal equations + Cholesky: several times faster under vmap on CPU than the default
-    # QR, and J^T J of a pose with the damping added is well conditioned.
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
+    # Normal equations + Cholesky (unrolled, see NormalCholesky): several times faster under
+    # vmap on CPU than the default QR, and J^T J of a pose with the damping added is well
+    # conditioned.
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=NormalCholesky())
     # Unrolled: one checkpoint per (bounded) LM step, so the backward pass recomputes nothing.
     adjoint = (
         optx.ImplicitAdjoint()
