@@ -51,7 +51,7 @@ from jaxpose.report import figures, tables
 from jaxpose.stages import StageRunner
 from jaxpose.train.checkpoint import config_differences
 from jaxpose.train.loop import train
-from jaxpose.train.tasks import Truth, detector_task, ground_truth, landmark_task, predict_all
+from jaxpose.train.tasks import Truth, detector_task, ground_truth, landmark_errors, landmark_task, predict_all
 
 STAGES = ["data", "landmarks", "ground_truth", "detector", "landmark_net", "init", "refine", "score", "report"]
 # What determines each trained model (stored with its checkpoints; a resume under another
@@ -135,8 +135,13 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
     uv, conf, valid = predict_all(boxed, cfg, state.variables, held, cfg.train.batch_size, cfg.train.workers)
     valid &= box_valid
     atomic_write(run_dir / "landmarks_pred.npz", lambda p: np.savez(p, uv=uv, confidence=conf, valid=valid))
-    err = np.linalg.norm(uv - truth.uv[held], axis=-1)[truth.visible[held] & valid[:, None]]
-    return {"err_px_mean": float(err.mean()), "err_px_median": float(np.median(err)), "skipped_images": int((~valid).sum())}
+    return {**_landmark_error(truth, held, uv, valid), "skipped_images": int((~valid).sum())}
+
+
+def _landmark_error(truth: Truth, held: np.ndarray, uv: np.ndarray, valid: np.ndarray) -> dict:
+    """The held-out landmark error under the names of metrics.json."""
+    err = landmark_errors(truth, held, uv, valid)
+    return {"err_px_mean": err["mean_px"], "err_px_median": err["median_px"]}
 
 
 def stage_init(cfg, ds, points, run_dir: Path) -> dict:
@@ -174,14 +179,13 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds) -
     ref = np.load(run_dir / "refined.npz")
     valid = lmp["valid"]
     q_gt, t_gt = ds.q[held][valid], ds.t[held][valid]
-    err = np.linalg.norm(lmp["uv"] - truth.uv[held], axis=-1)[truth.visible[held] & valid[:, None]]
     finite = np.all(np.isfinite(lmp["uv"]), -1)
     return {
         "fold": fold,
         "n_images": int(valid.sum()),
         "skipped_images": int((~valid).sum()),
         "detection": iou_report(truth.boxes[held][valid], box["boxes"][valid]),
-        "landmarks": {"err_px_mean": float(err.mean()), "err_px_median": float(np.median(err))},
+        "landmarks": _landmark_error(truth, held, lmp["uv"], valid),
         "init": pose_report(q_gt, t_gt, init["q"][valid], init["t"][valid]),
         "refined": pose_report(q_gt, t_gt, ref["q"][valid], ref["t"][valid]),
         "outliers_per_image": float((finite & ~ref["inliers"])[valid].sum(1).mean()),

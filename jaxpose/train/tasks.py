@@ -165,9 +165,10 @@ def predict_all(
     return np.concatenate(preds), np.concatenate(confs), np.concatenate(valid)
 
 
-def landmark_errors(truth: Truth, indices: np.ndarray, uv: np.ndarray) -> dict:
-    """Pixel errors of the landmarks in frame."""
-    err = np.linalg.norm(uv - truth.uv[indices], axis=-1)[truth.visible[indices]]
+def landmark_errors(truth: Truth, indices: np.ndarray, uv: np.ndarray, valid: np.ndarray | None = None) -> dict:
+    """Pixel errors of the landmarks in frame, over the images ``valid`` (default: all)."""
+    counted = truth.visible[indices] if valid is None else truth.visible[indices] & valid[:, None]
+    err = np.linalg.norm(uv - truth.uv[indices], axis=-1)[counted]
     return {"median_px": float(np.median(err)), "mean_px": float(np.mean(err)), "p90_px": float(np.percentile(err, 90)), "n": int(err.size)}
 
 
