@@ -16,13 +16,18 @@ import sys
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from experiments.cli import run_and_report
 from jaxpose.config import load_config
 from jaxpose.errors import JaxposeInputError
+from jaxpose.geometry import Camera
 from jaxpose.io import atomic_write
 from jaxpose.pose.config import RefineConfig
+from jaxpose.pose.ransac import ransac_pnp
+from jaxpose.pose.salmpe import salmpe_args, salmpe_jit
 
 REQUIRED = ("points2d", "points3d", "K")
 OPTIONAL = ("confidence", "q_init", "t_init")
@@ -83,15 +88,7 @@ def load_correspondences(path: str | Path) -> dict:
 
 
 def refine_file(input_path: str, output_path: str, config: RefineConfig) -> dict:
-    import jax
-
-    jax.config.update("jax_enable_x64", True)  # float32 stays available as pose.dtype
-    import jax.numpy as jnp
-
-    from jaxpose.geometry import Camera
-    from jaxpose.pose.ransac import ransac_pnp
-    from jaxpose.pose.salmpe import salmpe_args, salmpe_jit
-
+    jax.config.update("jax_enable_x64", True)  # before any array; float32 stays available as pose.dtype
     corr = load_correspondences(input_path)
     # The image size plays no part in the refinement; the principal point's double stands in.
     size = (max(1, round(2 * corr["K"][0, 2])), max(1, round(2 * corr["K"][1, 2])))
