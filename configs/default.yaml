@@ -29,6 +29,7 @@ model:
   - 4
   head: full
   head_channels: 32
+  init: official
   dtype: float32
 heatmaps:
   input_size: 768
@@ -38,6 +39,7 @@ heatmaps:
   beta: 1.0
   radius: 6
   dark_blur_sigma: 2.0
+  coord_weight: 0.0
 detector:
   model:
     width: 18
@@ -53,6 +55,7 @@ detector:
     - 4
     head: quarter
     head_channels: 32
+    init: official
     dtype: float32
   train:
     seed: 0

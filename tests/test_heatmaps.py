@@ -8,6 +8,7 @@ import pytest
 from jaxpose.data.crops import apply_affine, square_crop_affine
 from jaxpose.heatmaps import (
     argmax_quarter,
+    coordinate_l1,
     dark,
     decode_to_image,
     gaussian_heatmaps,
@@ -98,3 +99,27 @@ def test_loss_is_eq2_visibility_weighted():
     assert float(heatmap_mse(target, target, v)) == 0.0
     # An invisible landmark's map does not matter.
     assert float(heatmap_mse(pred.at[1, :, :, 0].set(9.0), target, v)) == pytest.approx(expected, rel=1e-12)
+
+
+def test_coordinate_term_is_the_weighted_mean_l1():
+    pred = jnp.array([[[1.0, 2.0], [5.0, 5.0]], [[0.0, 0.0], [3.0, -1.0]]])
+    target = jnp.zeros_like(pred)
+    v = jnp.array([[1.0, 0.0], [0.0, 1.0]])
+    assert float(coordinate_l1(pred, target, v)) == pytest.approx((3.0 + 4.0) / 2)
+    assert float(coordinate_l1(pred, target, jnp.zeros_like(v))) == 0.0
+
+
+def test_coordinate_term_through_soft_argmax_pulls_the_mass_toward_the_target(peaks):
+    # A map whose blob sits 2 px right of the target: the gradient step moves the decoded x left.
+    c, maps = peaks
+    target = c[:1, :4]
+    h = gaussian_heatmaps(target + jnp.array([2.0, 0.0]), SIDE, SIDE, 2.0)
+    v = jnp.ones(target.shape[:2])
+
+    def loss(h):
+        return coordinate_l1(soft_argmax(h, radius=6), target, v)
+
+    g = jax.grad(loss)(h)
+    stepped = soft_argmax(h - 1e-2 * g / jnp.abs(g).max(), radius=6)
+    assert np.all(np.isfinite(np.asarray(g)))
+    assert np.all(np.asarray(stepped[..., 0] - soft_argmax(h, radius=6)[..., 0]) < 0)

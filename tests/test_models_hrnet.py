@@ -78,6 +78,16 @@ def test_official_initialisation(small):
     assert all(float(jnp.abs(m).max()) == 0 for m in jax.tree.leaves(v["batch_stats"])[::2])
 
 
+def test_he_initialisation_scales_kernels_by_fan_in(small):
+    model = small[1]["quarter"][0]
+    v = init_variables(model, (2, 64, 64, 1), seed=0, scheme="he")
+    kernels = [k for k in jax.tree.leaves(v["params"]) if k.ndim == 4]
+    big = [k for k in kernels if k.size >= 4096]  # enough samples for a 5% std check
+    assert big and all(abs(float(k.std()) / np.sqrt(2 / np.prod(k.shape[:-1])) - 1) < 0.05 for k in big)
+    with pytest.raises(ValueError, match="official"):
+        init_variables(model, (2, 64, 64, 1), seed=0, scheme="xavier")
+
+
 def test_stride2_conv_pads_symmetrically_like_pytorch():
     # A centre-tap kernel: with PyTorch padding (1, 1) output (1, 1) is input (2, 2); flax's
     # "SAME" pads (0, 1) on an even input and would read input (3, 3) there instead.

@@ -124,6 +124,8 @@ def peak_confidence(heatmaps: Float[Array, "b h w k"]) -> Float[Array, "b k"]:
 
 
 Decoder = Callable[[Float[Array, "b h w k"]], Float[Array, "b k 2"]]
+# Those with a useful gradient with respect to the heatmap (the argmax ones have none).
+DIFFERENTIABLE_DECODERS = ("soft_argmax", "soft_argmax_window")
 
 
 def make_decoder(name: str, *, beta: float = 1.0, radius: int = 3, blur_sigma: float = 0.0) -> Decoder:

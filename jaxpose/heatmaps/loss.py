@@ -1,4 +1,5 @@
-"""The paper's eq. (2): visibility-weighted mean squared heatmap error."""
+"""The paper's eq. (2), visibility-weighted mean squared heatmap error, and an optional
+integral-regression term on decoded coordinates."""
 
 from __future__ import annotations
 
@@ -17,3 +18,16 @@ def heatmap_mse(
     """
     per_landmark = jnp.mean((pred - target) ** 2, axis=(1, 2))  # b k
     return jnp.mean(jnp.mean(weight * per_landmark, axis=-1))
+
+
+def coordinate_l1(
+    pred: Float[Array, "b k 2"], target: Float[Array, "b k 2"], weight: Float[Array, "b k"]
+) -> Float[Array, ""]:
+    """Weighted mean L1 distance |dx| + |dy| over the landmarks with weight (0 if none).
+
+    Through a soft-argmax this pulls each map's mass toward its landmark directly, which
+    the per-pixel MSE only does once a blob has formed near it (Sun et al. 2018, integral
+    regression).
+    """
+    per_landmark = jnp.sum(jnp.abs(pred - target), axis=-1)
+    return jnp.sum(weight * per_landmark) / jnp.maximum(jnp.sum(weight), 1.0)

@@ -185,21 +185,39 @@ def hrnet_small(n_out: int, width: int = 8, **kwargs) -> HRNet:
 
 # Official pose-hrnet init_weights: conv and transposed-conv kernels N(0, 0.001), biases 0, BN 1/0.
 KERNEL_INIT_STD = 1e-3
+INIT_SCHEMES = ("official", "he")
 
 
-def init_variables(model: nn.Module, input_shape: tuple[int, ...], seed: int) -> dict:
-    """Variables of ``model`` with the official initialisation, drawn in NumPy from ``seed``.
+def _kernel_std(scheme: str, shape: tuple[int, ...], output_layer: bool) -> float:
+    """N(0, 0.001) (official), or He's sqrt(2 / fan_in) for kernels (kh, kw, in, out) except
+    the output layer's, which stays small so the first maps are near zero, like the targets'
+    background (He there starts the loss ~100x above an all-zero map's)."""
+    if scheme not in INIT_SCHEMES:
+        raise ValueError(f"unknown init scheme {scheme!r}; valid: {list(INIT_SCHEMES)}")
+    if scheme == "official" or output_layer:
+        return KERNEL_INIT_STD
+    return float(np.sqrt(2.0 / np.prod(shape[:-1])))
 
-    Only the shapes are traced (``eval_shape``): compiling flax's ``init`` for HRNet takes
-    tens of seconds on a CPU, drawing the values takes milliseconds.
+
+def init_variables(model: nn.Module, input_shape: tuple[int, ...], seed: int, scheme: str = "official") -> dict:
+    """Variables of ``model`` drawn in NumPy from ``seed``: kernels by ``scheme``, biases and
+    BN offsets 0, BN scales and variances 1.
+
+    ``he`` trains faster from scratch on small data: the official tiny kernels shrink the
+    signal ~30x per layer, so features start near zero and the heatmap loss is flat for many
+    steps. Only the shapes are traced (``eval_shape``): compiling flax's ``init`` for HRNet
+    takes tens of seconds on a CPU, drawing the values takes milliseconds.
     """
     shapes = jax.eval_shape(model.init, jax.random.key(0), jnp.zeros(input_shape, jnp.float32))
     rng = np.random.default_rng(seed)
+    n_out = getattr(model, "n_out", None)
 
     def draw(path, leaf):
         name = path[-1].key
         if name == "kernel":
-            value = rng.normal(0.0, KERNEL_INIT_STD, leaf.shape)
+            # The model's own (top-level) layer that emits the n_out maps.
+            output_layer = len(path) == 3 and leaf.shape[-1] == n_out
+            value = rng.normal(0.0, _kernel_std(scheme, leaf.shape, output_layer), leaf.shape)
         elif name in ("scale", "var"):
             value = np.ones(leaf.shape)
         else:  # bias, BN offset and running mean

@@ -17,6 +17,8 @@ class ModelConfig:
     stage_blocks: tuple[int, ...] = (4, 4, 4)  # basic blocks per branch in those stages
     head: Literal["quarter", "full"] = "full"  # full: the paper's input-resolution heatmaps
     head_channels: int = 32
+    # Kernel initialisation: the official N(0, 0.001), or He (faster from scratch on small data).
+    init: Literal["official", "he"] = "official"
     dtype: Literal["float32", "bfloat16"] = "float32"
 
 
@@ -29,6 +31,10 @@ class HeatmapConfig:
     beta: float = 1.0  # soft-argmax sharpening power (>= 1)
     radius: int = 6  # soft-argmax window, heatmap pixels
     dark_blur_sigma: float = 2.0  # DARK's smoothing (0: none)
+    # Weight of an integral-regression term added to eq. (2): the mean L1 distance (heatmap
+    # pixels) between the decoder's coordinates and the target, over the visible landmarks.
+    # It needs a differentiable decoder (soft_argmax or soft_argmax_window); 0 is the paper.
+    coord_weight: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -18,9 +18,18 @@ import numpy as np
 from jaxtyping import Array, Float, UInt8
 
 from jaxpose.data import PoseDataset, in_frame
+from jaxpose.errors import JaxposeInputError
 from jaxpose.data.crops import CropJitter, apply_affine, invert_affine, jittered_affine, sample_jitter, warp_crop
 from jaxpose.geometry import Camera
-from jaxpose.heatmaps import decode_to_image, gaussian_heatmaps, heatmap_mse, input_to_heatmap, make_decoder
+from jaxpose.heatmaps import (
+    DIFFERENTIABLE_DECODERS,
+    coordinate_l1,
+    decode_to_image,
+    gaussian_heatmaps,
+    heatmap_mse,
+    input_to_heatmap,
+    make_decoder,
+)
 from jaxpose.landmarks import landmark_boxes, project_landmarks
 from jaxpose.metrics.boxes import box_iou
 from jaxpose.models import DETECTOR_OUTPUTS, build_hrnet, decode_boxes, detector_loss
@@ -54,6 +63,7 @@ class Task:
     loss: Callable[[Array, dict], Array]
     augment: AugmentConfig
     truth: Truth
+    init: str = "official"  # kernel initialisation scheme (ModelConfig.init)
 
 
 def window_camera(size: int) -> Camera:
@@ -78,6 +88,10 @@ def _crop_sample(ds: PoseDataset, truth: Truth, i: int, box, size: int, margin: 
     }
 
 
+def config_decoder(hm: HeatmapConfig):
+    return make_decoder(hm.decoder, beta=hm.beta, radius=hm.radius, blur_sigma=hm.dark_blur_sigma)
+
+
 def landmark_task(
     ds: PoseDataset, points: np.ndarray, cfg: Config, truth: Truth, boxes: np.ndarray | None = None
 ) -> Task:
@@ -89,13 +103,24 @@ def landmark_task(
         jitter = CropJitter() if rng is None else sample_jitter(rng, cfg.train.augment)
         return _crop_sample(ds, truth, i, boxes[i], size, hm.margin, jitter)
 
+    if hm.coord_weight and hm.decoder not in DIFFERENTIABLE_DECODERS:
+        raise JaxposeInputError(
+            f"heatmaps.coord_weight = {hm.coord_weight} needs a differentiable heatmaps.decoder "
+            f"({', '.join(DIFFERENTIABLE_DECODERS)}), not {hm.decoder!r}"
+        )
+    decoder = config_decoder(hm)
+
     def loss(out, batch):
-        stride = size / out.shape[2]
-        target = gaussian_heatmaps(input_to_heatmap(batch["uv"], stride), out.shape[1], out.shape[2], hm.sigma)
-        return heatmap_mse(out, target.astype(out.dtype), batch["weight"] * batch["valid"][:, None])
+        centres = input_to_heatmap(batch["uv"], size / out.shape[2])
+        target = gaussian_heatmaps(centres, out.shape[1], out.shape[2], hm.sigma)
+        weight = batch["weight"] * batch["valid"][:, None]
+        value = heatmap_mse(out, target.astype(out.dtype), weight)
+        if hm.coord_weight:
+            value = value + hm.coord_weight * coordinate_l1(decoder(out), centres, weight)
+        return value
 
     model = build_hrnet(cfg.model, len(points))
-    return Task("landmarks", model, size, sample, loss, cfg.train.augment, truth)
+    return Task("landmarks", model, size, sample, loss, cfg.train.augment, truth, cfg.model.init)
 
 
 def detector_task(ds: PoseDataset, cfg: Config, truth: Truth) -> Task:
@@ -114,7 +139,7 @@ def detector_task(ds: PoseDataset, cfg: Config, truth: Truth) -> Task:
         return detector_loss(out, boxes, size, det.sigma, det.size_weight, batch["valid"])
 
     model = build_hrnet(det.model, DETECTOR_OUTPUTS)
-    return Task("detector", model, size, sample, loss, det.train.augment, truth)
+    return Task("detector", model, size, sample, loss, det.train.augment, truth, det.model.init)
 
 
 def predictor(task: Task, cfg: Config, ensemble: bool = False):
@@ -133,7 +158,7 @@ def _predictor(name: str, model: nn.Module, input_size: int, hm: HeatmapConfig, 
         return model.apply(variables, to_input(images), train=False)
 
     if name == "landmarks":
-        decoder = make_decoder(hm.decoder, beta=hm.beta, radius=hm.radius, blur_sigma=hm.dark_blur_sigma)
+        decoder = config_decoder(hm)
 
         def predict(variables, images, affines):
             return decode_to_image(decoder, forward(variables, images), affines, input_size)
