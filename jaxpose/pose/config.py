@@ -31,6 +31,11 @@ class RefineConfig:
     # The authors' code drops a point only if it is also unconfident; the paper does not.
     confidence_gate: bool = False
     gate_confidence: float = 0.8
+    # 0: the paper's hard outlier mask (keep a point iff its residual <= eps). > 0: a C^1
+    # step from 1 to 0 over eps -+ this many px, so that the refined pose, hence the score,
+    # is a differentiable function of eps0 and lambda_eps (schedule tuning); far points still
+    # get exactly 0.
+    mask_softness_px: float = 0.0
     # "delta": Ceres HuberLoss(delta), quadratic up to delta px (the paper's L_delta).
     # "delta_squared": HuberLoss(delta^2), quadratic up to delta^2 px (the authors' code).
     huber_scale: Literal["delta", "delta_squared"] = "delta"
@@ -64,6 +69,8 @@ class RefineConfig:
         for key in positive:
             if not getattr(self, key) > 0:
                 raise JaxposeInputError(f"pose.{key} must be > 0, got {getattr(self, key)!r}")
+        if not self.mask_softness_px >= 0:
+            raise JaxposeInputError(f"pose.mask_softness_px must be >= 0, got {self.mask_softness_px!r}")
         for key in ("lambda_delta", "lambda_eps"):
             if not 0 < getattr(self, key) <= 1:
                 raise JaxposeInputError(f"pose.{key} must be in (0, 1], got {getattr(self, key)!r}")

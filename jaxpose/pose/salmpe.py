@@ -4,7 +4,9 @@ One jit-compiled function: the rounds are a ``lax.scan`` and the batch a ``vmap`
 whole fold is one call. Each round solves LMPE(H_t, T_t, delta), then keeps the points
 with raw residual r_i(T_{t+1}) <= eps (with the confidence gate: drops a point only if it
 is also below ``gate_confidence``), then cools delta and eps. A removal that would leave
-fewer than 4 points is not made (the pose would no longer be determined).
+fewer than 4 points is not made (the pose would no longer be determined). H_t is held as a
+weight per point, 0 or 1; with ``mask_softness_px`` > 0 a smooth step in [0, 1] instead
+(a point is an inlier while its weight is >= 1/2).
 
 Degenerate images (fewer than 4 usable points, non-finite inputs, every usable point
 behind the camera at the initial pose) return their initial pose with converged=False.
@@ -85,6 +87,22 @@ def _all_finite(x, axis=-1):
     return jnp.all(jnp.isfinite(x), axis=axis)
 
 
+def _keep_weights(keep, r, eps, droppable, softness: float):
+    """H_t+1 as weights: ``keep`` times whether each residual r_i is within eps (a C^1 step
+    of half-width ``softness`` px, or the hard test at 0); ``keep`` unchanged if that would
+    leave fewer than MIN_POINTS points."""
+    s = jnp.sum(r * r, axis=-1)
+    if softness == 0:
+        stay = (s <= eps * eps).astype(keep.dtype)
+    else:
+        # ||r|| with a finite gradient at r = 0.
+        norm = jnp.where(s > 0, jnp.sqrt(jnp.where(s > 0, s, 1.0)), 0.0)
+        x = jnp.clip((eps + softness - norm) / (2 * softness), 0.0, 1.0)
+        stay = x * x * (3 - 2 * x)
+    new = keep * jnp.where(droppable, stay, 1.0)
+    return jnp.where(jnp.sum(new > 0) >= MIN_POINTS, new, keep)
+
+
 def _salmpe_one(points2d, confidence, q0, t0, points3d, K, dist, schedule: Schedule, config: RefineConfig):
     ok2d, ok3d = _all_finite(points2d), _all_finite(points3d)
     z = jnp.where(ok2d[:, None], points2d, 0.0)
@@ -109,21 +127,21 @@ def _salmpe_one(points2d, confidence, q0, t0, points3d, K, dist, schedule: Sched
     droppable = conf < config.gate_confidence if config.confidence_gate else jnp.ones_like(kept0)
 
     def round_(carry, _):
-        R, t, kept, delta, eps = carry
-        problem = Problem(z, X, K, dist, jnp.where(kept, base_weight, 0.0))
+        R, t, keep, delta, eps = carry
+        problem = Problem(z, X, K, dist, base_weight * keep)
         R, t, ok, steps = solve_round(R, t, problem, huber_scale(delta, config), config)
         r, _ = reprojection(R, t, problem)
-        dropped = kept & droppable & (jnp.sum(r * r, axis=-1) > eps * eps)
-        kept = jnp.where(jnp.sum(kept & ~dropped) >= MIN_POINTS, kept & ~dropped, kept)
+        keep = _keep_weights(keep, r, eps, droppable, config.mask_softness_px)
         delta = jnp.maximum(schedule.delta_min, schedule.lambda_delta * delta)
         eps = jnp.maximum(schedule.eps_min, schedule.lambda_eps * eps)
-        return (R, t, kept, delta, eps), (R, t, kept, ok, steps)
+        return (R, t, keep, delta, eps), (R, t, keep, ok, steps)
 
-    init = (R_start, t_start, kept_start, schedule.delta0, schedule.eps0)
-    (R, t, kept, _, _), (Rs, ts, keeps, oks, steps) = jax.lax.scan(round_, init, length=config.t_max)
+    init = (R_start, t_start, kept_start.astype(X.dtype), schedule.delta0, schedule.eps0)
+    (R, t, keep, _, _), (Rs, ts, keeps, oks, steps) = jax.lax.scan(round_, init, length=config.t_max)
 
     q = rotmat_to_quat(R)
     good = valid & _all_finite(q) & _all_finite(t)
+    kept = keep >= 0.5
     std = pose_std(R, t, Problem(z, X, K, dist, kept.astype(X.dtype)))
     return SALMPEResult(
         q=jnp.where(good, q, q_init),
@@ -133,7 +151,7 @@ def _salmpe_one(points2d, confidence, q0, t0, points3d, K, dist, schedule: Sched
         num_steps=jnp.sum(steps),
         round_q=jnp.where(good, rotmat_to_quat(Rs), q_init),
         round_t=jnp.where(good, ts, t_init),
-        round_inliers=keeps & good,
+        round_inliers=(keeps >= 0.5) & good,
         pose_std=jnp.where(good, std, jnp.inf),
     )
 
