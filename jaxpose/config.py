@@ -69,6 +69,43 @@ class Config:
     pose: RefineConfig = RefineConfig()
 
 
+@dataclasses.dataclass(frozen=True)
+class AblationConfig:
+    """Settings of ``experiments.ablate_pose`` (loaded on their own, ``--set field=value``:
+    they do not change a run, so they are not part of the run's ``Config``, and adding them
+    there would make every existing run folder's config.json differ). The defaults are
+    sized for the quick config's fold (160 held-out images, the quick net) on 2 CPU cores."""
+
+    # Fine-tuning: extra Adam steps from the trained landmark net, per variant (heatmap loss
+    # only, pose loss only, both); the batch size also fixes the chunk of every
+    # differentiated refinement (one compilation).
+    finetune_steps: int = 150
+    finetune_lr: float = 1e-4
+    batch_size: int = 8
+    # In the mixed loss each term is divided by its value on the first batch; this weighs
+    # the pose term's relative change against the heatmap term's.
+    mix_pose_weight: float = 1.0
+    # Schedule tuning: training-fold images, Adam steps on log delta0, log eps0, logit lambda.
+    tune_images: int = 160
+    tune_steps: int = 25
+    tune_lr: float = 0.05
+    mask_softness_px: float = 1.0  # the smooth outlier mask's half-width while tuning
+    lmpe_delta: float = 1.0  # "LMPE with a fixed delta": this delta, no outlier removal
+    seed: int = 0
+    workers: int = 2
+
+    def __post_init__(self):
+        for key in ("batch_size", "tune_images"):
+            if not getattr(self, key) >= 1:
+                raise JaxposeInputError(f"{key} must be >= 1, got {getattr(self, key)!r}")
+        for key in ("finetune_steps", "tune_steps"):
+            if not getattr(self, key) >= 0:
+                raise JaxposeInputError(f"{key} must be >= 0, got {getattr(self, key)!r}")
+        for key in ("finetune_lr", "tune_lr", "mask_softness_px", "lmpe_delta"):
+            if not getattr(self, key) > 0:
+                raise JaxposeInputError(f"{key} must be > 0, got {getattr(self, key)!r}")
+
+
 def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
 

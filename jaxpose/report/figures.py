@@ -130,3 +130,52 @@ def scores_over_rounds(scores: dict[str, np.ndarray], path: str | Path) -> Path:
     ax.legend()
     fig.tight_layout()
     return _save(fig, path)
+
+
+def influence_bars(names: Sequence[str], series: dict[str, np.ndarray], path: str | Path, ylabel: str) -> Path:
+    """Grouped bars, one group per landmark, one bar per series (e.g. rotation, translation)."""
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    x = np.arange(len(names))
+    width = 0.8 / max(len(series), 1)
+    for k, (label, values) in enumerate(series.items()):
+        ax.bar(x + (k - (len(series) - 1) / 2) * width, np.asarray(values, np.float64), width, label=label)
+    ax.set_xticks(x, [str(n) for n in names], rotation=45, ha="right", fontsize=8)
+    ax.set_ylabel(ylabel)
+    ax.legend()
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def calibration_plot(pairs: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path) -> Path:
+    """Actual against predicted error, log-log, one panel per quantity, with y = x."""
+    fig, axes = plt.subplots(1, len(pairs), figsize=(5 * len(pairs), 4), squeeze=False)
+    for ax, (label, (predicted, actual)) in zip(axes[0], pairs.items()):
+        p, a = np.asarray(predicted, np.float64), np.asarray(actual, np.float64)
+        ok = np.isfinite(p) & np.isfinite(a) & (p > 0) & (a > 0)
+        ax.scatter(p[ok], a[ok], s=8, alpha=0.6)
+        if ok.any():
+            lo, hi = min(p[ok].min(), a[ok].min()), max(p[ok].max(), a[ok].max())
+            ax.plot([lo, hi], [lo, hi], "k--", lw=1, label="actual = predicted")
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.legend()
+        ax.set_xlabel(f"predicted {label}")
+        ax.set_ylabel(f"actual {label}")
+        ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def loss_curves(curves: dict[str, np.ndarray], path: str | Path, ylabel: str) -> Path:
+    """One line per run over its steps (log scale; non-finite points left out)."""
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for label, values in curves.items():
+        values = np.asarray(values, np.float64)
+        ax.plot(np.arange(1, len(values) + 1), values, label=label)
+    ax.set_xlabel("step")
+    ax.set_ylabel(ylabel)
+    ax.set_yscale("log")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    return _save(fig, path)

@@ -1,0 +1,88 @@
+"""Derivatives of the refined pose with respect to the 2D landmarks, and what they tell.
+
+``salmpe_vjp`` pulls cotangents of SA-LMPE's (q, t) back to the 2D landmarks through the
+config's adjoint. It is one jit-compiled function (the expensive compilation of the
+refinement's derivative) shared by the pose loss's gradient (``jaxpose.train.pose_loss``)
+and the landmark influences here; callers that keep the batch size fixed (``chunks``) reuse
+one compilation.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Iterator
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from jaxpose.geometry import Camera
+from jaxpose.pose.config import RefineConfig
+from jaxpose.pose.salmpe import salmpe_args, salmpe_jit
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def salmpe_vjp(
+    points2d, points3d, K, dist, q0, t0, confidence, schedule, ct_q, ct_t, *, config: RefineConfig
+) -> Float[Array, "batch n 2"]:
+    """sum_b <ct_q_b, dq_b/dz> + <ct_t_b, dt_b/dz> with respect to ``points2d`` (the arguments
+    of `salmpe_jit`, then the cotangents (B, 4) and (B, 3)). Each image's pose depends only
+    on its own landmarks, so row b is image b's own pull-back."""
+
+    def pose(z):
+        res = salmpe_jit(z, points3d, K, dist, q0, t0, confidence, schedule, config=config)
+        return res.q, res.t
+
+    _, pull = jax.vjp(pose, points2d)
+    return pull((ct_q.astype(q0.dtype), ct_t.astype(t0.dtype)))[0]
+
+
+def chunks(n: int, size: int) -> Iterator[tuple[np.ndarray, int]]:
+    """(row indices, how many are real) of ``n`` rows in chunks of exactly ``size``, the last
+    padded by repeating its final row, so that every chunk has the shape one compilation was
+    made for."""
+    for start in range(0, n, size):
+        idx = np.arange(start, min(start + size, n))
+        yield np.concatenate([idx, np.full(size - len(idx), idx[-1])]), len(idx)
+
+
+def landmark_influence(
+    points2d: Float[np.ndarray, "batch n 2"],
+    points3d: Float[np.ndarray, "n 3"],
+    camera: Camera,
+    q0: Float[np.ndarray, "batch 4"],
+    t0: Float[np.ndarray, "batch 3"],
+    confidence: Float[np.ndarray, "batch n"],
+    *,
+    config: RefineConfig,
+    chunk: int,
+) -> dict[str, np.ndarray]:
+    """Per image and landmark, how far the refined pose moves per pixel of that landmark:
+    ``rotation`` = ||d angle / d z_i|| (rad/px, the Frobenius norm of 2 (I - q q^T) dq/dz_i,
+    the rotation angle's rate), ``translation`` = ||dt/dz_i|| / ||t|| (1/px, S_T's rate);
+    both in the units of the score. Also the refined ``q``, ``t``, ``inliers``, ``converged``.
+    An outlier has influence 0 (it is masked out of the final round)."""
+    dtype = jnp.dtype(config.dtype)
+    B, N, _ = np.shape(points2d)
+    arrays = [np.asarray(a, dtype) for a in (points2d, q0, t0, confidence)]
+    out = {k: [] for k in ("rotation", "translation", "q", "t", "inliers", "converged")}
+    for idx, real in chunks(B, chunk):
+        z, q_init, t_init, conf = (a[idx] for a in arrays)
+        args = salmpe_args(z, np.asarray(points3d, dtype), camera, q_init, t_init, conf, config=config)
+        res = jax.tree.map(np.asarray, salmpe_jit(*args, config=config))
+        # Rows of the Jacobians: one pull-back per pose coordinate, batched over the images.
+        eye_q, eye_t = np.eye(4), np.eye(3)
+        zero_q, zero_t = np.zeros((chunk, 4)), np.zeros((chunk, 3))
+        Jq = np.stack([np.asarray(salmpe_vjp(*args, np.tile(eye_q[k], (chunk, 1)), zero_t, config=config)) for k in range(4)], 1)
+        Jt = np.stack([np.asarray(salmpe_vjp(*args, zero_q, np.tile(eye_t[k], (chunk, 1)), config=config)) for k in range(3)], 1)
+        tangent = np.eye(4) - res.q[:, :, None] * res.q[:, None, :]  # d angle = 2 |P dq| for unit q
+        d_angle = 2 * np.einsum("bij,bjnc->binc", tangent, Jq)
+        norm_t = np.linalg.norm(res.t, axis=1)[:, None]
+        # A failed image keeps its initial pose (t may be 0) and has zero derivatives.
+        per_t = np.where(norm_t > 0, 1 / np.where(norm_t > 0, norm_t, 1.0), 0.0)
+        out["rotation"].append(np.sqrt(np.sum(d_angle**2, axis=(1, 3)))[:real])
+        out["translation"].append((np.sqrt(np.sum(Jt**2, axis=(1, 3))) * per_t)[:real])
+        for k in ("q", "t", "inliers", "converged"):
+            out[k].append(getattr(res, k)[:real])
+    return {k: np.concatenate(v) for k, v in out.items()}
