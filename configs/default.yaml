@@ -40,6 +40,7 @@ heatmaps:
   radius: 6
   dark_blur_sigma: 2.0
   coord_weight: 0.0
+  recrop: 0
 detector:
   model:
     width: 18

@@ -51,7 +51,15 @@ from jaxpose.report import figures, tables
 from jaxpose.stages import StageRunner
 from jaxpose.train.checkpoint import config_differences
 from jaxpose.train.loop import train
-from jaxpose.train.tasks import Truth, detector_task, ground_truth, landmark_errors, landmark_task, predict_all
+from jaxpose.train.tasks import (
+    Truth,
+    detector_task,
+    ground_truth,
+    landmark_errors,
+    landmark_task,
+    predict_all,
+    predict_landmarks,
+)
 
 STAGES = ["data", "landmarks", "ground_truth", "detector", "landmark_net", "init", "refine", "score", "report"]
 # What determines each trained model (stored with its checkpoints; a resume under another
@@ -131,8 +139,7 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
                   resume=True, progress=progress)
     boxes = np.array(truth.boxes, copy=True)
     boxes[held] = np.where(box_valid[:, None], held_boxes, truth.boxes[held])
-    boxed = landmark_task(ds, points, cfg, truth, boxes=boxes)
-    uv, conf, valid = predict_all(boxed, cfg, state.variables, held, cfg.train.batch_size, cfg.train.workers)
+    uv, conf, valid = predict_landmarks(ds, points, cfg, truth, state.variables, held, boxes)
     valid &= box_valid
     atomic_write(run_dir / "landmarks_pred.npz", lambda p: np.savez(p, uv=uv, confidence=conf, valid=valid))
     return {**_landmark_error(truth, held, uv, valid), "skipped_images": int((~valid).sum())}

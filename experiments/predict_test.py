@@ -34,7 +34,7 @@ from jaxpose.metrics import write_submission
 from jaxpose.pose import ransac_pnp, salmpe
 from jaxpose.train.ensemble import stack_variables
 from jaxpose.train.loop import train
-from jaxpose.train.tasks import Truth, detector_task, landmark_task, predict_all
+from jaxpose.train.tasks import Truth, detector_task, landmark_task, predict_all, predict_landmarks
 
 TEST_SPLITS = {"speed": ("test", "real_test"), "speedplus": ("lightbox", "sunlamp")}
 HELD_OUT_LABELS = "test_labels.json"
@@ -82,8 +82,7 @@ def predict_split(cfg: Config, ds, points, det_vars, lm_vars) -> dict:
     blank = no_labels(len(ds), len(points), ds.camera)
     det = cfg.detector.train
     boxes, _, box_ok = predict_all(detector_task(ds, cfg, blank), cfg, det_vars, idx, det.batch_size, det.workers, True)
-    task = landmark_task(ds, points, cfg, dataclasses.replace(blank, boxes=boxes), boxes=boxes)
-    uv, conf, ok = predict_all(task, cfg, lm_vars, idx, cfg.train.batch_size, cfg.train.workers, True)
+    uv, conf, ok = predict_landmarks(ds, points, cfg, dataclasses.replace(blank, boxes=boxes), lm_vars, idx, boxes, True)
     init = ransac_pnp(uv, points, ds.camera.K, ds.camera.dist, conf, cfg.pose)
     res = salmpe(jnp.asarray(uv), jnp.asarray(points), ds.camera, jnp.asarray(init.q), jnp.asarray(init.t),
                  jnp.asarray(conf), config=cfg.pose)

@@ -35,6 +35,10 @@ class HeatmapConfig:
     # pixels) between the decoder's coordinates and the target, over the visible landmarks.
     # It needs a differentiable decoder (soft_argmax or soft_argmax_window); 0 is the paper.
     coord_weight: float = 0.0
+    # Extra prediction passes, each on crops around the box of the previous pass's landmarks
+    # (the box rule of the ground truth), so detector errors in centre and size are corrected
+    # by the landmark net itself. 0 is the paper (one pass on the detector's boxes).
+    recrop: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,5 +82,5 @@ class DetectorConfig:
     radius: int = 6  # centre soft-argmax window, heatmap pixels (3 sigma)
 
 
-# Changing these between a run and its resume does not change the result.
-RUNTIME_FIELDS = ("checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every")
+# Changing these between a run and its resume does not change the trained weights.
+RUNTIME_FIELDS = ("checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop")

@@ -190,6 +190,28 @@ def predict_all(
     return np.concatenate(preds), np.concatenate(confs), np.concatenate(valid)
 
 
+def predict_landmarks(
+    ds: PoseDataset,
+    points: np.ndarray,
+    cfg: Config,
+    truth: Truth,
+    variables: dict,
+    indices: np.ndarray,
+    boxes: np.ndarray,
+    ensemble: bool = False,
+):
+    """(uv, confidence, valid) of ``indices`` from crops around ``boxes`` (rows of the whole
+    dataset), then ``cfg.heatmaps.recrop`` passes on the boxes of the previous landmarks."""
+    boxes = np.array(boxes, dtype=np.float64, copy=True)
+    for p in range(1 + cfg.heatmaps.recrop):
+        if p:
+            found = np.asarray(landmark_boxes(jnp.asarray(uv), ds.camera, cfg.landmarks.margin))
+            boxes[indices] = np.where(valid[:, None], found, boxes[indices])
+        task = landmark_task(ds, points, cfg, truth, boxes=boxes)
+        uv, conf, valid = predict_all(task, cfg, variables, indices, cfg.train.batch_size, cfg.train.workers, ensemble)
+    return uv, conf, valid
+
+
 def landmark_errors(truth: Truth, indices: np.ndarray, uv: np.ndarray, valid: np.ndarray | None = None) -> dict:
     """Pixel errors of the landmarks in frame, over the images ``valid`` (default: all)."""
     counted = truth.visible[indices] if valid is None else truth.visible[indices] & valid[:, None]
