@@ -86,8 +86,13 @@ class Run:
     _nets: tuple | None = None
 
     def nets(self) -> tuple[dict, dict]:
-        """(detector, landmark net) variables, restored once."""
+        """(detector, landmark net) variables, restored once. Their checkpoints must be there:
+        restoring goes through the training loop, which would otherwise train afresh."""
         if self._nets is None:
+            for name, epochs in (("detector", self.cfg.detector.train.epochs), ("landmark_net", self.cfg.train.epochs)):
+                ckpt = self.dir / name / "checkpoints"
+                if epochs > 0 and not (ckpt.is_dir() and any(p.name.isdigit() for p in ckpt.iterdir())):
+                    raise JaxposeInputError(f"{ckpt}: no checkpoint of the trained {name}")
             self._nets = predict_test.trained_variables(self.cfg, self.dir, self.ds, self.points)
         return self._nets
 

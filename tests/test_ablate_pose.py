@@ -211,9 +211,13 @@ def test_cli_writes_the_sensitivity_part_and_resumes(small_run, capsys):
     assert (run / "report.md").read_text().count("## Pose ablations") == 1
 
 
-def test_cli_names_the_missing_file(tmp_path, capsys):
+def test_cli_names_the_missing_file(tmp_path, small_run, capsys):
     assert ablate_pose.main(["--run", str(tmp_path)]) == 2
     assert f"{tmp_path / 'config.json'}: missing" in capsys.readouterr().err
+    # The small run has no trained nets: the parts that need them stop, naming the folder.
+    run = small_run[-1]
+    assert ablate_pose.main(["--run", str(run), "--parts", "decoders", "--no-progress"]) == 2
+    assert f"{run / 'detector' / 'checkpoints'}: no checkpoint" in capsys.readouterr().err
 
 
 @pytest.mark.slow

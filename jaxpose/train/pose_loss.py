@@ -50,7 +50,8 @@ def pose_score(q, t, q_gt, t_gt, weight: Float[Array, " batch"]) -> Float[Array,
     real = weight > 0
     q_gt = jnp.where(real[:, None], q_gt, IDENTITY)
     t_gt = jnp.where(real[:, None], t_gt, jnp.array([0.0, 0.0, 1.0]))
-    return jnp.sum(weight * kpec_score(q_gt, t_gt, q, t)) / jnp.maximum(jnp.sum(weight), 1.0)
+    total = jnp.sum(weight)
+    return jnp.sum(weight * kpec_score(q_gt, t_gt, q, t)) / jnp.where(total > 0, total, 1.0)
 
 
 _score_and_cotangent = jax.jit(jax.value_and_grad(pose_score, argnums=(0, 1)))
