@@ -49,7 +49,7 @@ from jaxpose.pose.sensitivity import landmark_influence
 from jaxpose.pose.tuning import schedule_of, tune_schedule
 from jaxpose.report import figures
 from jaxpose.train.pose_loss import finetune, with_pose
-from jaxpose.train.tasks import detector_task, landmark_errors, landmark_task, predict_all
+from jaxpose.train.tasks import detector_task, landmark_errors, landmark_task, predict_all, predict_landmarks
 
 PARTS = ("decoders", "refinement", "finetune", "sensitivity")
 DECODERS = ("argmax_quarter", "dark", "soft_argmax", "soft_argmax_window")
@@ -96,11 +96,12 @@ class Run:
             self._nets = predict_test.trained_variables(self.cfg, self.dir, self.ds, self.points)
         return self._nets
 
-    def boxed_task(self, indices: np.ndarray, boxes: np.ndarray):
-        """The landmark task cropping ``indices`` around ``boxes`` (the detector's)."""
+    def landmarks(self, cfg: Config, variables: dict, indices: np.ndarray, boxes: np.ndarray):
+        """(uv, confidence, valid) of ``indices`` from crops around ``boxes`` (the detector's),
+        as cv_fold predicts them (with its ``heatmaps.recrop`` passes)."""
         all_boxes = np.array(self.truth.boxes, copy=True)
         all_boxes[indices] = boxes
-        return landmark_task(self.ds, self.points, self.cfg, self.truth, boxes=all_boxes)
+        return predict_landmarks(self.ds, self.points, cfg, self.truth, variables, indices, all_boxes)
 
 
 def open_run(run_dir: Path) -> Run:
@@ -160,8 +161,8 @@ def evaluate(run: Run, uv, conf, valid, pose_cfg=None, schedule=None) -> dict:
 def predict_held(run: Run, variables: dict, decoder: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Held-out landmarks from the detector's boxes, decoded with ``decoder``."""
     cfg = dataclasses.replace(run.cfg, heatmaps=dataclasses.replace(run.cfg.heatmaps, decoder=decoder))
-    task = run.boxed_task(run.held, np.where(run.box_valid[:, None], run.held_boxes, run.truth.boxes[run.held]))
-    uv, conf, ok = predict_all(task, cfg, variables, run.held, cfg.train.batch_size, cfg.train.workers)
+    boxes = np.where(run.box_valid[:, None], run.held_boxes, run.truth.boxes[run.held])
+    uv, conf, ok = run.landmarks(cfg, variables, run.held, boxes)
     return uv, conf, ok & run.box_valid
 
 
@@ -187,7 +188,7 @@ def _tuning_images(run: Run, settings: AblationConfig) -> dict:
     cfg = run.cfg
     boxes, _, box_ok = predict_all(detector_task(run.ds, cfg, run.truth), cfg, det, idx,
                                    cfg.detector.train.batch_size, cfg.detector.train.workers)
-    uv, conf, ok = predict_all(run.boxed_task(idx, boxes), cfg, lm, idx, cfg.train.batch_size, cfg.train.workers)
+    uv, conf, ok = run.landmarks(cfg, lm, idx, boxes)
     keep = ok & box_ok
     idx, uv, conf = idx[keep], uv[keep], conf[keep]
     if len(idx) < 1:
