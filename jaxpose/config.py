@@ -151,6 +151,12 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             raise JaxposeInputError(f"{where}: expected an integer, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str):
+            # YAML 1.1 reads exponents without a dot (1e-8, as json.dumps writes them) as strings.
+            try:
+                return float(value)
+            except ValueError:
+                pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise JaxposeInputError(f"{where}: expected a number, got {value!r}")
         return float(value)

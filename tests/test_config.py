@@ -1,8 +1,9 @@
+import json
 from pathlib import Path
 
 import pytest
 
-from jaxpose.config import Config, load_config, parse_overrides
+from jaxpose.config import Config, config_to_dict, load_config, parse_overrides
 from jaxpose.errors import JaxposeInputError
 
 
@@ -22,6 +23,14 @@ def test_file_then_overrides(tmp_path):
 
 def test_int_is_accepted_as_float():
     assert load_config(overrides=["data.scale=1"]).data.scale == 1.0
+
+
+def test_exponent_without_a_dot_is_a_float(tmp_path):
+    # YAML 1.1 reads 1e-8 as a string; json.dumps writes floats that way (a run's config.json).
+    assert load_config(overrides=["pose.rtol=1e-8"]).pose.rtol == 1e-8
+    cfg = load_config(overrides=["pose.rtol=1e-8", "pose.atol=2.5e-12"])
+    (tmp_path / "config.json").write_text(json.dumps(config_to_dict(cfg)))
+    assert load_config(tmp_path / "config.json") == cfg
 
 
 @pytest.mark.parametrize(
