@@ -46,7 +46,7 @@ def test_huber_rescale_gradient_is_exact(a):
         return 0.5 * jnp.sum(eu**2 + ev**2)
 
     r = jnp.asarray(np.random.default_rng(1).normal(size=(50, 2)) * 3 * a)
-    g_r, g_a = jax.grad(loss, argnums=(0, 1))(r, jnp.asarray(a))
+    g_r, g_a = jax.jit(jax.grad(loss, argnums=(0, 1)))(r, jnp.asarray(a))
     s = jnp.sum(r**2, 1, keepdims=True)
     drho = jnp.where(s <= a * a, 1.0, a / jnp.sqrt(s))  # rho'(s); d(0.5 rho)/dr = rho' r
     np.testing.assert_allclose(g_r, drho * r, rtol=1e-12)
@@ -66,14 +66,16 @@ def test_residuals_mask_and_cheirality():
     problem = _problem(fold["clean"][0], weight)
     R = quat_to_rotmat(jnp.asarray(fold["q_gt"][0]))
     y = jnp.concatenate([jnp.zeros(3), jnp.asarray(fold["t_gt"][0])])
-    eu, ev = robust_residuals(y, (problem, R, 1.0))
+    # Jitted (as in LMPE): op by op, these calls compile ~190 single-primitive programs.
+    residuals = jax.jit(lambda y: robust_residuals(y, (problem, R, 1.0)))
+    eu, ev = residuals(y)
     np.testing.assert_allclose(np.asarray(eu), 0, atol=1e-8)
     # Move the camera so that the landmarks are behind it: kept ones get the penalty,
     # the excluded one stays 0, and the Jacobian stays finite.
     y_behind = y.at[5].set(-1.0)
-    eu, _ = robust_residuals(y_behind, (problem, R, 1.0))
+    eu, _ = residuals(y_behind)
     assert np.all(np.asarray(eu)[weight > 0] == PENALTY_PX) and float(eu[3]) == 0.0
-    J = jax.jacfwd(lambda y: robust_residuals(y, (problem, R, 1.0)))(y_behind)
+    J = jax.jit(jax.jacfwd(residuals))(y_behind)
     assert all(np.all(np.isfinite(np.asarray(j))) for j in J)
 
 

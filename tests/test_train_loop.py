@@ -56,7 +56,8 @@ def uninterrupted(tiny, tmp_path_factory):
 
 
 def _same(a, b) -> bool:
-    return jax.tree.all(jax.tree.map(lambda x, y: bool(jnp.array_equal(x, y)), a, b))
+    # Exact equality on the host: jnp.array_equal would compile two small programs per leaf shape.
+    return jax.tree.all(jax.tree.map(lambda x, y: np.array_equal(np.asarray(x), np.asarray(y)), a, b))
 
 
 class Kill(Exception):
