@@ -88,6 +88,41 @@ def _crop_sample(ds: PoseDataset, truth: Truth, i: int, box, size: int, margin: 
     }
 
 
+# The losses are values (frozen dataclasses) rather than closures: tasks built from equal
+# settings -- every fold of a CV run, every test on one config -- then share the cached,
+# compiled train step (jaxpose.train.loop keys its cache on the loss).
+@dataclasses.dataclass(frozen=True)
+class LandmarkLoss:
+    """Eq. (2) on Gaussian targets, plus ``coord_weight`` x the decoded points' L1 error."""
+
+    input_size: int
+    heatmaps: HeatmapConfig
+
+    def __call__(self, out: Float[Array, "b h w k"], batch: dict) -> Float[Array, ""]:
+        hm = self.heatmaps
+        centres = input_to_heatmap(batch["uv"], self.input_size / out.shape[2])
+        target = gaussian_heatmaps(centres, out.shape[1], out.shape[2], hm.sigma)
+        weight = batch["weight"] * batch["valid"][:, None]
+        value = heatmap_mse(out, target.astype(out.dtype), weight)
+        if hm.coord_weight:
+            value = value + hm.coord_weight * coordinate_l1(config_decoder(hm)(out), centres, weight)
+        return value
+
+
+@dataclasses.dataclass(frozen=True)
+class DetectorLoss:
+    """Centre heatmap + log size, against the relaxed boxes of the landmarks in the window."""
+
+    input_size: int
+    sigma: float
+    size_weight: float
+    margin: float
+
+    def __call__(self, out: Float[Array, "b h w 3"], batch: dict) -> Float[Array, ""]:
+        boxes = landmark_boxes(batch["uv"], window_camera(self.input_size), self.margin)
+        return detector_loss(out, boxes, self.input_size, self.sigma, self.size_weight, batch["valid"])
+
+
 def config_decoder(hm: HeatmapConfig):
     return make_decoder(hm.decoder, beta=hm.beta, radius=hm.radius, blur_sigma=hm.dark_blur_sigma)
 
@@ -108,16 +143,7 @@ def landmark_task(
             f"heatmaps.coord_weight = {hm.coord_weight} needs a differentiable heatmaps.decoder "
             f"({', '.join(DIFFERENTIABLE_DECODERS)}), not {hm.decoder!r}"
         )
-    decoder = config_decoder(hm)
-
-    def loss(out, batch):
-        centres = input_to_heatmap(batch["uv"], size / out.shape[2])
-        target = gaussian_heatmaps(centres, out.shape[1], out.shape[2], hm.sigma)
-        weight = batch["weight"] * batch["valid"][:, None]
-        value = heatmap_mse(out, target.astype(out.dtype), weight)
-        if hm.coord_weight:
-            value = value + hm.coord_weight * coordinate_l1(decoder(out), centres, weight)
-        return value
+    loss = LandmarkLoss(size, hm)
 
     model = build_hrnet(cfg.model, len(points))
     return Task("landmarks", model, size, sample, loss, cfg.train.augment, truth, cfg.model.init)
@@ -128,16 +154,12 @@ def detector_task(ds: PoseDataset, cfg: Config, truth: Truth) -> Task:
     det = cfg.detector
     size = det.input_size
     full = np.array([-0.5, -0.5, ds.camera.width - 0.5, ds.camera.height - 0.5])
-    camera = window_camera(size)
 
     def sample(i: int, rng: np.random.Generator | None) -> dict:
         jitter = CropJitter() if rng is None else sample_jitter(rng, det.train.augment)
         return _crop_sample(ds, truth, i, full, size, 1.0, jitter)
 
-    def loss(out, batch):
-        boxes = landmark_boxes(batch["uv"], camera, cfg.landmarks.margin)
-        return detector_loss(out, boxes, size, det.sigma, det.size_weight, batch["valid"])
-
+    loss = DetectorLoss(size, det.sigma, det.size_weight, cfg.landmarks.margin)
     model = build_hrnet(det.model, DETECTOR_OUTPUTS)
     return Task("detector", model, size, sample, loss, det.train.augment, truth, det.model.init)
 
