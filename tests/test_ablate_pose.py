@@ -38,6 +38,8 @@ from jaxpose.train.tasks import ground_truth, landmark_task
 B = 4
 POSE = RefineConfig(max_lm_steps=3)
 TINY_NET = "{width: 8, stage1_planes: 8, stage1_blocks: 1, stage_modules: [1, 1], stage_blocks: [1, 1], head: quarter}"
+# The fine-tuning test's net: one HRNet stage (two branches), the least the net's update compiles.
+SMALL_NET = "{width: 8, stage1_planes: 8, stage1_blocks: 1, stage_modules: [1], stage_blocks: [1], head: quarter}"
 
 
 def perturbed(q_gt, t_gt, seed=0, angle_deg=2.0):
@@ -86,6 +88,7 @@ def test_pose_loss_gradient_matches_finite_differences(fold):
     heat = gaussian_heatmaps(jnp.asarray((window + 0.5) / stride - 0.5), size // stride, size // stride, 1.5)
     decoder = make_decoder("soft_argmax_window", radius=4)
 
+    @jax.jit  # one compilation instead of one per operation, three times over
     def decode(hm):
         return decode_to_image(decoder, hm, jnp.asarray(affine), size)[0]
 
@@ -125,7 +128,7 @@ def small_run(tmp_path_factory):
     cfg_path = tmp / "tiny.yaml"
     cfg_path.write_text("\n".join([
         f"data: {{root: {root}, n_folds: 6}}",
-        f"model: {TINY_NET}",
+        f"model: {SMALL_NET}",
         "heatmaps: {input_size: 64, decoder: soft_argmax_window}",
         "train: {fold: 2, epochs: 0, batch_size: 4, lr_step_epochs: [], workers: 2}",
         "pose: {max_lm_steps: 3}",
