@@ -17,16 +17,20 @@ model:
   stage_modules: [1, 1, 1]
   stage_blocks: [2, 2, 2]
   head: quarter
+  # 20 epochs, fold 1, ground-truth boxes: 8.9 px median with He, 12.8 px with the official init.
+  init: he
 heatmaps:
   input_size: 128
   margin: 1.25
   # sigma 3 / radius 6 with train.batch_size 8 and rotation p 0.3, measured together:
-  # 25.8 vs 27.9 px median after 5 epochs (sigma 1.5, radius 4, batch 16, p 0.6); 20 epochs
-  # of this config: 12.8 px median on fold 1 in 876 s (30 epochs of the old one: 13.6 px;
-  # measured with the loss x1000, to which Adam is invariant: 80 steps matched to 3 digits).
+  # 25.8 vs 27.9 px median after 5 epochs (sigma 1.5, radius 4, batch 16, p 0.6). 20 epochs
+  # of this config: 8.9 px median on fold 1 (ground-truth boxes; 849 s under load 5).
   sigma: 3.0
   decoder: soft_argmax_window
   radius: 6
+  # A second pass on the box of the first pass's landmarks: fold 1 (He init, 20 epochs), on the
+  # detector's boxes 20.7 px median with one pass, 16.8 with two, 16.3 with three.
+  recrop: 1
 train:
   seed: 0
   fold: 1
@@ -43,12 +47,15 @@ train:
     brightness: 0.05  # dark images (satellite pixels mostly 0.1-0.2): a -0.2 shift clips much of it to black
 detector:
   model:
-    width: 8
-    stage1_planes: 16
+    # Fold 1, 12 epochs: mean IoU 0.54 at width 16 (369 s under load 5), 0.43 at width 8
+    # (353 s), 0.44 at width 8 with input 192 (709 s).
+    width: 16
+    stage1_planes: 32
     stage1_blocks: 1
     stage_modules: [1, 1, 1]
     stage_blocks: [1, 1, 1]
     head: quarter
+    init: he
   input_size: 128
   sigma: 2.0
   size_weight: 0.02
