@@ -41,6 +41,7 @@ def test_exponent_without_a_dot_is_a_float(tmp_path):
         (["data.scale=big"], "config.data.scale: expected a number"),
         (["data.n_folds=2.5"], "config.data.n_folds: expected an integer"),
         (["data.skip_bad=1"], "expected true or false"),
+        (["heatmaps.recrop=-1"], "heatmaps.recrop must be >= 0"),
         (["data=3"], "expected a mapping"),
         (["novalue"], "expected section.field=value"),
     ],

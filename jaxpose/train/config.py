@@ -6,6 +6,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+from jaxpose.errors import JaxposeInputError
+
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,6 +41,11 @@ class HeatmapConfig:
     # (the box rule of the ground truth), so detector errors in centre and size are corrected
     # by the landmark net itself. 0 is the paper (one pass on the detector's boxes).
     recrop: int = 0
+
+    def __post_init__(self):
+        for key in ("coord_weight", "recrop"):
+            if not getattr(self, key) >= 0:
+                raise JaxposeInputError(f"heatmaps.{key} must be >= 0, got {getattr(self, key)!r}")
 
 
 @dataclasses.dataclass(frozen=True)

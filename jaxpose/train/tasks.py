@@ -18,8 +18,8 @@ import numpy as np
 from jaxtyping import Array, Float, UInt8
 
 from jaxpose.data import PoseDataset, in_frame
-from jaxpose.errors import JaxposeInputError
 from jaxpose.data.crops import CropJitter, apply_affine, invert_affine, jittered_affine, sample_jitter, warp_crop
+from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry import Camera
 from jaxpose.heatmaps import (
     DIFFERENTIABLE_DECODERS,
