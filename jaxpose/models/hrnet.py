@@ -191,7 +191,7 @@ INIT_SCHEMES = ("official", "he")
 def _kernel_std(scheme: str, shape: tuple[int, ...], output_layer: bool) -> float:
     """N(0, 0.001) (official), or He's sqrt(2 / fan_in) for kernels (kh, kw, in, out) except
     the output layer's, which stays small so the first maps are near zero, like the targets'
-    background (He there starts the loss ~100x above an all-zero map's)."""
+    background (He there started the quick config's loss ~160x above an all-zero map's)."""
     if scheme not in INIT_SCHEMES:
         raise ValueError(f"unknown init scheme {scheme!r}; valid: {list(INIT_SCHEMES)}")
     if scheme == "official" or output_layer:
@@ -203,9 +203,10 @@ def init_variables(model: nn.Module, input_shape: tuple[int, ...], seed: int, sc
     """Variables of ``model`` drawn in NumPy from ``seed``: kernels by ``scheme``, biases and
     BN offsets 0, BN scales and variances 1.
 
-    ``he`` trains faster from scratch on small data: the official tiny kernels shrink the
-    signal ~30x per layer, so features start near zero and the heatmap loss is flat for many
-    steps. Only the shapes are traced (``eval_shape``): compiling flax's ``init`` for HRNet
+    ``he`` trained faster from scratch on the synthetic set (quick config, 20 epochs: 8.9 px
+    against 12.8 px). A likely reason: behind BatchNorm a kernel's scale does not change the
+    output, so Adam's steps of about lr are large relative to kernels of std 0.001 (the
+    effective learning rate of a scale-invariant weight is lr / |w|). Only the shapes are traced (``eval_shape``): compiling flax's ``init`` for HRNet
     takes tens of seconds on a CPU, drawing the values takes milliseconds.
     """
     shapes = jax.eval_shape(model.init, jax.random.key(0), jnp.zeros(input_shape, jnp.float32))
