@@ -23,21 +23,22 @@ heatmaps:
   input_size: 128
   margin: 1.25
   # sigma 3 / radius 6 with train.batch_size 8 and rotation p 0.3, measured together:
-  # 25.8 vs 27.9 px median after 5 epochs (sigma 1.5, radius 4, batch 16, p 0.6). 20 epochs
-  # of this config: 8.9 px median on fold 1 (ground-truth boxes; 849 s under load 5).
+  # 25.8 vs 27.9 px median after 5 epochs (sigma 1.5, radius 4, batch 16, p 0.6).
   sigma: 3.0
   decoder: soft_argmax_window
   radius: 6
-  # A second pass on the box of the first pass's landmarks: fold 1 (He init, 20 epochs), on the
-  # detector's boxes 20.7 px median with one pass, 16.8 with two, 16.3 with three.
+  # A second pass on the box of the first pass's landmarks: fold 1 (He init, 20 epochs, the
+  # width-8 detector's boxes): 20.7 px median with one pass, 16.8 with two, 16.3 with three.
   recrop: 1
 train:
   seed: 0
   fold: 1
-  epochs: 20
+  # Fold 1, ground-truth boxes: 7.2 px median after 30 epochs (539 s, nothing else running),
+  # 8.9 px after 20 (397 s).
+  epochs: 30
   batch_size: 8  # twice the updates per epoch
   lr: 0.002
-  lr_step_epochs: [15, 19]
+  lr_step_epochs: [23, 28]
   checkpoint_every: 400
   workers: 2
   prefetch: 4
