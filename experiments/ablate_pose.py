@@ -154,7 +154,7 @@ def evaluate(run: Run, uv, conf, valid, pose_cfg=None, schedule=None) -> dict:
         "landmark_px_median": err["median_px"],
         "init": score_poses(run, init.q, init.t, valid),
         "refined": score_poses(run, np.asarray(res.q), np.asarray(res.t), valid),
-        "outliers_per_image": float((~np.asarray(res.inliers))[valid].sum(1).mean()),
+        "outliers_per_image": cv_fold.outliers_per_image(uv, res.inliers, valid),
     }
 
 
@@ -217,7 +217,7 @@ def part_refinement(run: Run, settings: AblationConfig, progress: bool) -> dict:
     def refined(cfg, schedule=None) -> dict:
         res = salmpe(*args, schedule, config=cfg)
         return {**score_poses(run, np.asarray(res.q), np.asarray(res.t), valid),
-                "outliers_per_image": float((~np.asarray(res.inliers))[valid].sum(1).mean())}
+                "outliers_per_image": cv_fold.outliers_per_image(uv, res.inliers, valid)}
 
     out = {"RANSAC PnP only": score_poses(run, init["q"], init["t"], valid)}
     out.update({name: refined(cfg) for name, cfg in variants.items()})

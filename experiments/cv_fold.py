@@ -186,7 +186,6 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds) -
     ref = np.load(run_dir / "refined.npz")
     valid = lmp["valid"]
     q_gt, t_gt = ds.q[held][valid], ds.t[held][valid]
-    finite = np.all(np.isfinite(lmp["uv"]), -1)
     return {
         "fold": fold,
         "n_images": int(valid.sum()),
@@ -195,10 +194,15 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds) -
         "landmarks": _landmark_error(truth, held, lmp["uv"], valid),
         "init": pose_report(q_gt, t_gt, init["q"][valid], init["t"][valid]),
         "refined": pose_report(q_gt, t_gt, ref["q"][valid], ref["t"][valid]),
-        "outliers_per_image": float((finite & ~ref["inliers"])[valid].sum(1).mean()),
+        "outliers_per_image": outliers_per_image(lmp["uv"], ref["inliers"], valid),
         "converged_rate": float(ref["converged"][valid].mean()),
         "init_success_rate": float(init["success"][valid].mean()),
     }
+
+
+def outliers_per_image(uv: np.ndarray, inliers: np.ndarray, valid: np.ndarray) -> float:
+    """Usable (finite) points SA-LMPE removed, per readable image."""
+    return float((np.all(np.isfinite(uv), -1) & ~np.asarray(inliers))[valid].sum(1).mean())
 
 
 def stage_score(fold, run_dir, truth, held, ds) -> dict:
