@@ -19,6 +19,7 @@ from jaxpose.train.config import HeatmapConfig, ModelConfig, TrainConfig
 from jaxpose.train.ensemble import ensemble_heatmaps, stack_variables
 from jaxpose.train.loader import Loader
 from jaxpose.train.loop import TrainingDiverged, train
+from jaxpose.train.state import lr_schedule
 from jaxpose.train.tasks import ground_truth, landmark_task, predict_all
 
 TINY = ModelConfig(width=8, stage1_planes=8, stage1_blocks=1, stage_modules=(1, 1), stage_blocks=(1, 1), head="quarter")
@@ -163,3 +164,23 @@ def test_prediction_maps_back_to_full_image_pixels(tiny, uninterrupted):
     side = 1.25 * np.max(boxes[:, 2:] - boxes[:, :2], axis=1)
     centre = 0.5 * (boxes[:, :2] + boxes[:, 2:])
     assert np.all(np.abs(uv - centre[:, None]) <= side[:, None, None] / 2 + 1e-3)
+
+
+@pytest.mark.parametrize("warmup", [0.0, 0.5])
+def test_step_schedule_drops_at_the_configured_epochs(warmup):
+    cfg = TrainConfig(epochs=6, lr=2e-3, lr_step_epochs=(3, 5), lr_factor=0.1, warmup_epochs=warmup)
+    s = lr_schedule(cfg, 10)
+    assert float(s(0)) == (0.0 if warmup else pytest.approx(2e-3))
+    if warmup:
+        assert float(s(2)) == pytest.approx(2e-3 * 2 / 5)
+    # The drops stay at epochs 3 and 5 whatever the warm-up.
+    assert [float(s(i)) for i in (29, 30, 49, 50)] == pytest.approx([2e-3, 2e-4, 2e-4, 2e-5])
+
+
+def test_cosine_schedule_warms_up_then_decays_to_zero():
+    cfg = TrainConfig(epochs=4, lr=1e-3, lr_schedule="cosine", warmup_epochs=1)
+    s = lr_schedule(cfg, 10)
+    values = np.array([float(s(i)) for i in range(41)])
+    assert values[0] == 0.0 and values[10] == pytest.approx(1e-3)
+    assert np.all(np.diff(values[:11]) > 0) and np.all(np.diff(values[10:]) < 0)
+    assert values[25] == pytest.approx(0.5e-3, rel=1e-5) and values[40] == pytest.approx(0.0, abs=1e-12)

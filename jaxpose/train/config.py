@@ -17,7 +17,8 @@ class ModelConfig:
     stage1_blocks: int = 4
     stage_modules: tuple[int, ...] = (1, 4, 3)  # modules of stages 2, 3, 4
     stage_blocks: tuple[int, ...] = (4, 4, 4)  # basic blocks per branch in those stages
-    head: Literal["quarter", "full"] = "full"  # full: the paper's input-resolution heatmaps
+    # full: the paper's input-resolution heatmaps; concat: HRNetV2's all-branch features, 1/4 res
+    head: Literal["quarter", "full", "concat"] = "full"
     head_channels: int = 32
     # Kernel initialisation: the official N(0, 0.001), or He (faster from scratch on small data).
     init: Literal["official", "he"] = "official"
@@ -29,6 +30,9 @@ class HeatmapConfig:
     input_size: int = 768  # square crop fed to the landmark net
     margin: float = 1.25  # crop side / larger side of the box
     sigma: float = 2.0  # target Gaussian, heatmap pixels (authors' code 2, paper text 1)
+    # mse: the paper's eq. (2). softmax_kl: each map a distribution over its pixels (spatial
+    # softmax), KL from the normalised target; the net's maps are then that softmax x 2 pi sigma^2.
+    loss: Literal["mse", "softmax_kl"] = "mse"
     decoder: Literal["soft_argmax", "soft_argmax_window", "argmax_quarter", "dark"] = "argmax_quarter"
     beta: float = 1.0  # soft-argmax sharpening power (>= 1)
     radius: int = 6  # soft-argmax window, heatmap pixels
@@ -67,8 +71,12 @@ class TrainConfig:
     epochs: int = 180
     batch_size: int = 32  # global, over all devices and hosts
     lr: float = 1e-3
-    lr_step_epochs: tuple[int, ...] = (120, 170)
+    lr_step_epochs: tuple[float, ...] = (120, 170)
     lr_factor: float = 0.1
+    # "step": the paper's (lr_step_epochs, lr_factor); "cosine": half a cosine from lr to 0 over
+    # the run (lr_step_epochs, lr_factor unused). Either after warmup_epochs of linear warm-up.
+    lr_schedule: Literal["step", "cosine"] = "step"
+    warmup_epochs: float = 0.0
     augment: AugmentConfig = AugmentConfig()
     checkpoint_every: int = 1000  # steps
     keep_checkpoints: int = 2

@@ -59,21 +59,37 @@ def _boundaries(cfg: TrainConfig, steps_per_epoch: int) -> tuple[int, ...]:
 
 
 @functools.lru_cache(maxsize=32)
-def _schedule(lr: float, boundaries: tuple[int, ...], factor: float) -> optax.Schedule:
-    return optax.piecewise_constant_schedule(lr, {b: factor for b in boundaries})
+def _schedule(
+    kind: str, lr: float, boundaries: tuple[int, ...], factor: float, warmup: int, total: int
+) -> optax.Schedule:
+    if kind == "cosine":
+        # warmup_cosine_decay_schedule counts its decay steps from 0, warm-up included.
+        return optax.warmup_cosine_decay_schedule(0.0, lr, warmup, max(total, warmup + 1))
+    # join_schedules restarts the step count at the warm-up's end: shift the boundaries by it.
+    steps = optax.piecewise_constant_schedule(lr, {max(b - warmup, 0): factor for b in boundaries})
+    if not warmup:
+        return steps
+    return optax.join_schedules([optax.linear_schedule(0.0, lr, warmup), steps], [warmup])
+
+
+def _schedule_args(cfg: TrainConfig, steps_per_epoch: int) -> tuple:
+    warmup = int(round(cfg.warmup_epochs * steps_per_epoch))
+    return (cfg.lr_schedule, cfg.lr, _boundaries(cfg, steps_per_epoch), cfg.lr_factor, warmup, cfg.epochs * steps_per_epoch)
 
 
 def lr_schedule(cfg: TrainConfig, steps_per_epoch: int) -> optax.Schedule:
-    """lr, multiplied by ``lr_factor`` at each epoch of ``lr_step_epochs`` (the paper: 120, 170)."""
-    return _schedule(cfg.lr, _boundaries(cfg, steps_per_epoch), cfg.lr_factor)
+    """``step``: lr, multiplied by ``lr_factor`` at each epoch of ``lr_step_epochs`` (the paper:
+    120, 170). ``cosine``: a half cosine from lr to 0 over the run. Both after a linear warm-up
+    from 0 over ``warmup_epochs``."""
+    return _schedule(*_schedule_args(cfg, steps_per_epoch))
 
 
 @functools.lru_cache(maxsize=32)
-def _adam(lr: float, boundaries: tuple[int, ...], factor: float) -> optax.GradientTransformation:
-    return optax.adam(_schedule(lr, boundaries, factor))
+def _adam(*schedule_args) -> optax.GradientTransformation:
+    return optax.adam(_schedule(*schedule_args))
 
 
 def make_optimizer(cfg: TrainConfig, steps_per_epoch: int) -> optax.GradientTransformation:
-    """Adam on the step schedule. Cached: the optimiser is static in the jitted step, so an
+    """Adam on ``lr_schedule``. Cached: the optimiser is static in the jitted step, so an
     equal one lets a second run of the same settings reuse the compiled step."""
-    return _adam(cfg.lr, _boundaries(cfg, steps_per_epoch), cfg.lr_factor)
+    return _adam(*_schedule_args(cfg, steps_per_epoch))
