@@ -24,9 +24,10 @@ def test_parameter_count_matches_official(width, millions):
     assert round(_n_params(shapes["params"]) / 1e6, 1) == millions
 
 
-# The full head is tested on a two-stage net: the stages are covered by "quarter", and each
-# distinct network costs a compilation.
-SMALL = {"quarter": dict(head="quarter"), "full": dict(head="full", head_channels=8, stage_modules=(1,), stage_blocks=(1,))}
+# The full and concat heads are tested on a two-stage net: the stages are covered by
+# "quarter", and each distinct network costs a compilation.
+TWO_STAGES = dict(head_channels=8, stage_modules=(1,), stage_blocks=(1,))
+SMALL = {"quarter": dict(head="quarter"), "full": dict(head="full", **TWO_STAGES), "concat": dict(head="concat", **TWO_STAGES)}
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +49,7 @@ def small():
     return x, out
 
 
-@pytest.mark.parametrize("head, side", [("quarter", 16), ("full", 64)])
+@pytest.mark.parametrize("head, side", [("quarter", 16), ("full", 64), ("concat", 16)])
 def test_output_shapes(small, head, side):
     y = small[1][head][2]
     assert y.shape == (2, side, side, 5) and y.dtype == jnp.float32
@@ -61,7 +62,7 @@ def test_input_not_multiple_of_32_is_an_error(small):
         model.apply(variables, x[:, :48])
 
 
-@pytest.mark.parametrize("head", ["quarter", "full"])
+@pytest.mark.parametrize("head", ["quarter", "full", "concat"])
 def test_gradients_reach_every_parameter(small, head):
     grads = small[1][head][3]
     flat = jax.tree_util.tree_flatten_with_path(grads)[0]

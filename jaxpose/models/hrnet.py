@@ -4,7 +4,9 @@ Stem of two stride-2 3x3 convs; stage 1 of bottlenecks; stages 2-4 with 2/3/4 pa
 branches (channels width * 2**i) of basic blocks, joined by transition and fuse layers; the
 last module returns only the highest-resolution branch; a 1x1 conv (with bias) gives one
 heatmap per landmark at 1/4 of the input resolution. ``head="full"`` adds the paper's
-full-resolution head (1x1 conv + ReLU, then two stride-2 transposed convs).
+full-resolution head (1x1 conv + ReLU, then two stride-2 transposed convs); ``head="concat"``
+is HRNetV2's representation at 1/4 resolution (every branch upsampled and concatenated, then
+1x1 conv + BN + ReLU to ``head_channels``), so a narrow top branch is not the only input.
 
 Where flax defaults differ from PyTorch the PyTorch choice is made explicitly: symmetric
 padding (k // 2 each side, so stride-2 convs sample the same pixels as PyTorch's, unlike
@@ -131,8 +133,8 @@ class HRNet(nn.Module):
     stage1_blocks: int = 4
     stage_modules: Sequence[int] = (1, 4, 3)  # stages 2, 3, 4
     stage_blocks: Sequence[int] = (4, 4, 4)
-    head: Literal["quarter", "full"] = "quarter"
-    head_channels: int = 32  # features of the full-resolution head
+    head: Literal["quarter", "full", "concat"] = "quarter"
+    head_channels: int = 32  # features of the full-resolution and concat heads
     dtype: jnp.dtype = jnp.float32
 
     @nn.compact
@@ -150,9 +152,12 @@ class HRNet(nn.Module):
             channels = [self.width * 2**i for i in range(s + 2)]
             xs = self._transition(xs, channels, train)
             for m in range(modules):
-                last = s == n_stages - 1 and m == modules - 1
+                last = s == n_stages - 1 and m == modules - 1 and self.head != "concat"
                 xs = HRModule(channels, blocks, multi_scale_output=not last, dtype=self.dtype)(xs, train)
         y = xs[0]
+        if self.head == "concat":
+            y = jnp.concatenate([y] + [upsample_nearest(x, 2**i) for i, x in enumerate(xs) if i], axis=-1)
+            y = ConvBN(self.head_channels, kernel=1, dtype=self.dtype)(y, train)
         if self.head == "full":
             y = nn.relu(nn.Conv(self.head_channels, (1, 1), dtype=self.dtype)(y))
             y = nn.relu(self._up2(self.head_channels, y))
