@@ -1,4 +1,4 @@
-"""Heatmap targets, the eq. (2) loss and the sub-pixel decoders."""
+"""Heatmap targets, the eq. (2) and spatial-softmax losses and the sub-pixel decoders."""
 
 import jax
 import jax.numpy as jnp
@@ -15,7 +15,10 @@ from jaxpose.heatmaps import (
     heatmap_mse,
     input_to_heatmap,
     make_decoder,
+    output_maps,
     soft_argmax,
+    softmax_kl,
+    softmax_maps,
 )
 
 SIDE = 64
@@ -123,3 +126,56 @@ def test_coordinate_term_through_soft_argmax_pulls_the_mass_toward_the_target(pe
     stepped = soft_argmax(h - 1e-2 * g / jnp.abs(g).max(), radius=6)
     assert np.all(np.isfinite(np.asarray(g)))
     assert np.all(np.asarray(stepped[..., 0] - soft_argmax(h, radius=6)[..., 0]) < 0)
+
+
+def _log_gaussian(c, sigma):
+    """log of gaussian_heatmaps, finite where the map itself underflows to 0."""
+    y, x = jnp.mgrid[:SIDE, :SIDE]
+    d2 = (x[None, :, :, None] - c[:, None, None, :, 0]) ** 2 + (y[None, :, :, None] - c[:, None, None, :, 1]) ** 2
+    return -d2 / (2 * sigma**2)
+
+
+@pytest.mark.parametrize("sigma", [1.0, 2.0])
+def test_softmax_kl_is_zero_at_the_target_and_positive_elsewhere(peaks, sigma):
+    c, maps = peaks
+    target = maps[sigma]
+    v = jnp.ones(c.shape[:2])
+    # Logits equal to log target (+ any constant per map) put the softmax on the target.
+    assert abs(float(softmax_kl(_log_gaussian(c, sigma) + 3.0, target, v))) < 1e-10
+    assert float(softmax_kl(_log_gaussian(c + 1.0, sigma), target, v)) > 0.1
+
+
+def test_softmax_kl_weights_landmarks_and_ignores_the_invisible():
+    rng = np.random.default_rng(5)
+    logits = jnp.asarray(rng.normal(size=(2, 8, 8, 3)))
+    target = gaussian_heatmaps(jnp.asarray(rng.uniform(2, 5, (2, 3, 2))), 8, 8, 1.0)
+    v = jnp.array([[1.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    t = np.asarray(target) / np.asarray(target).sum(axis=(1, 2), keepdims=True)
+    flat = np.asarray(logits).reshape(2, 64, 3)
+    logq = (flat - np.log(np.exp(flat).sum(axis=1, keepdims=True))).reshape(2, 8, 8, 3)
+    kl = np.sum(t * (np.log(t) - logq), axis=(1, 2))
+    assert float(softmax_kl(logits, target, v)) == pytest.approx(float((kl * np.asarray(v)).sum() / 3), rel=1e-10)
+    assert float(softmax_kl(logits.at[1, :, :, 0].set(9.0), target, v)) == pytest.approx(float(softmax_kl(logits, target, v)))
+    assert float(softmax_kl(logits, target, jnp.zeros_like(v))) == 0.0
+
+
+def test_softmax_kl_gradient_is_finite_where_the_target_underflows():
+    # float32: exp(-d^2 / 2 sigma^2) is exactly 0 far from the centre, so t log t needs care.
+    target = gaussian_heatmaps(jnp.array([[[2.0, 2.0]]], jnp.float32), 64, 64, 1.0)
+    assert float(target.min()) == 0.0
+    logits = jnp.zeros((1, 64, 64, 1), jnp.float32)
+    value, g = jax.value_and_grad(softmax_kl)(logits, target, jnp.ones((1, 1), jnp.float32))
+    assert np.isfinite(float(value)) and np.all(np.isfinite(np.asarray(g)))
+    # Plain gradient descent on the logits moves the softmax's mode onto the landmark.
+    assert tuple(np.unravel_index(np.argmin(np.asarray(g)[0, :, :, 0]), (64, 64))) == (2, 2)
+
+
+@pytest.mark.parametrize("sigma", [1.0, 2.0])
+def test_softmax_maps_peak_near_one_and_decode_like_the_targets(peaks, sigma):
+    c, maps = peaks
+    out = softmax_maps(_log_gaussian(c, sigma) - 7.0, sigma)
+    np.testing.assert_allclose(np.asarray(out.max(axis=(1, 2))), 1.0, atol=0.2)
+    assert np.abs(np.asarray(soft_argmax(out, radius=int(3 * sigma)) - c)).max() < 0.05
+    assert output_maps(out, "mse", sigma) is out
+    with pytest.raises(ValueError, match="softmax_kl"):
+        output_maps(out, "l2", sigma)

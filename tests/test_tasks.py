@@ -11,11 +11,21 @@ from jaxpose.data import open_split
 from jaxpose.data.synthetic import write_dataset
 from jaxpose.data.tango import TANGO_LANDMARKS
 from jaxpose.errors import JaxposeInputError
-from jaxpose.heatmaps import coordinate_l1, gaussian_heatmaps, heatmap_mse, input_to_heatmap, soft_argmax
+from jaxpose.heatmaps import (
+    coordinate_l1,
+    decode_to_image,
+    gaussian_heatmaps,
+    heatmap_mse,
+    input_to_heatmap,
+    soft_argmax,
+    softmax_kl,
+    softmax_maps,
+)
 from jaxpose.landmarks import landmark_boxes
 from jaxpose.models import init_variables
 from jaxpose.train.config import HeatmapConfig, ModelConfig, TrainConfig
-from jaxpose.train.tasks import ground_truth, landmark_task, predict_all, predict_landmarks
+from jaxpose.train.ensemble import stack_variables
+from jaxpose.train.tasks import config_decoder, ground_truth, landmark_task, predict_all, predict_landmarks, to_input
 
 TINY = ModelConfig(width=8, stage1_planes=8, stage1_blocks=1, stage_modules=(1,), stage_blocks=(1,), head="quarter")
 
@@ -62,6 +72,45 @@ def test_coordinate_weight_adds_the_l1_of_the_decoded_points(tiny):
     extra = coordinate_l1(soft_argmax(out, radius=cfg.heatmaps.radius), centres, batch["weight"])
     assert float(mixed - plain) == pytest.approx(0.5 * float(extra), rel=1e-9)
     assert float(extra) > 0
+
+
+def test_softmax_kl_loss_and_its_coordinate_term_read_the_softmax_maps(tiny):
+    cfg, ds, truth = tiny
+    cfg = _with_heatmaps(cfg, loss="softmax_kl", coord_weight=0.5)
+    rng = np.random.default_rng(1)
+    out = jnp.asarray(rng.normal(0, 2, (2, 16, 16, len(TANGO_LANDMARKS))))
+    batch = {
+        "uv": jnp.asarray(rng.uniform(5, 58, (2, len(TANGO_LANDMARKS), 2))),
+        "weight": jnp.asarray(rng.integers(0, 2, (2, len(TANGO_LANDMARKS))), jnp.float64),
+        "valid": jnp.ones(2),
+    }
+    centres = input_to_heatmap(batch["uv"], 4.0)
+    target = gaussian_heatmaps(centres, 16, 16, cfg.heatmaps.sigma)
+    uv = soft_argmax(softmax_maps(out, cfg.heatmaps.sigma), radius=cfg.heatmaps.radius)
+    expected = softmax_kl(out, target, batch["weight"]) + 0.5 * coordinate_l1(uv, centres, batch["weight"])
+    got = landmark_task(ds, TANGO_LANDMARKS, cfg, truth).loss(out, batch)
+    assert float(got) == pytest.approx(float(expected), rel=1e-9)
+
+
+def test_softmax_kl_net_predicts_from_its_softmax_maps_alone_and_in_an_ensemble(tiny):
+    cfg, ds, truth = tiny
+    cfg = _with_heatmaps(cfg, loss="softmax_kl")
+    task = landmark_task(ds, TANGO_LANDMARKS, cfg, truth)
+    variables = init_variables(task.model, (1, 64, 64, 1), seed=0, scheme="he")
+    idx = np.arange(4)
+    uv, conf, _ = predict_all(task, cfg, variables, idx, 4, 1)
+    samples = [task.sample(int(i), None) for i in idx]
+    images = np.stack([b["image"] for b in samples])
+    affines = np.stack([b["affine"] for b in samples])
+    maps = softmax_maps(task.model.apply(variables, to_input(jnp.asarray(images)), train=False), cfg.heatmaps.sigma)
+    expected_uv, expected_conf = decode_to_image(config_decoder(cfg.heatmaps), maps, jnp.asarray(affines), 64)
+    np.testing.assert_allclose(uv, expected_uv, rtol=1e-6)  # float32 maps
+    np.testing.assert_allclose(conf, expected_conf, rtol=1e-6)
+    # The ensemble averages maps, not logits: a second model's maps change the mean map.
+    other = init_variables(task.model, (1, 64, 64, 1), seed=1, scheme="he")
+    _, conf2, _ = predict_all(task, cfg, stack_variables([variables, other]), idx, 4, 1, ensemble=True)
+    maps2 = softmax_maps(task.model.apply(other, to_input(jnp.asarray(images)), train=False), cfg.heatmaps.sigma)
+    np.testing.assert_allclose(conf2, np.asarray(((maps + maps2) / 2).max(axis=(1, 2))), rtol=1e-6)
 
 
 def test_recrop_predicts_again_around_the_box_of_the_previous_landmarks(tiny):

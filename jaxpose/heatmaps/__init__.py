@@ -9,11 +9,12 @@ from jaxpose.heatmaps.decoders import (
     peak_confidence,
     soft_argmax,
 )
-from jaxpose.heatmaps.loss import coordinate_l1, heatmap_mse
+from jaxpose.heatmaps.loss import HEATMAP_LOSSES, coordinate_l1, heatmap_mse, output_maps, softmax_kl, softmax_maps
 from jaxpose.heatmaps.targets import gaussian_heatmaps, heatmap_to_input, input_to_heatmap
 
 __all__ = [
     "DIFFERENTIABLE_DECODERS",
+    "HEATMAP_LOSSES",
     "coordinate_l1",
     "argmax_quarter",
     "dark",
@@ -23,6 +24,9 @@ __all__ = [
     "heatmap_to_input",
     "input_to_heatmap",
     "make_decoder",
+    "output_maps",
     "peak_confidence",
     "soft_argmax",
+    "softmax_kl",
+    "softmax_maps",
 ]

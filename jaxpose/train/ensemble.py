@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Callable, Sequence
 
 import flax.linen as nn
 import jax
@@ -16,7 +16,12 @@ def stack_variables(variables: Sequence[dict]) -> dict:
 
 
 def ensemble_heatmaps(
-    model: nn.Module, stacked: dict, images: Float[Array, "b h w c"]
+    model: nn.Module,
+    stacked: dict,
+    images: Float[Array, "b h w c"],
+    to_maps: Callable[[Array], Array] = lambda out: out,
 ) -> Float[Array, "b ho wo k"]:
-    per_model = jax.vmap(lambda v: model.apply(v, images, train=False))(stacked)
+    """The mean over the stacked models of ``to_maps`` of each one's output (the heatmaps
+    of a net whose raw output is not one, e.g. a spatial-softmax net's logits)."""
+    per_model = jax.vmap(lambda v: to_maps(model.apply(v, images, train=False)))(stacked)
     return per_model.mean(axis=0)

@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from jaxpose.data.crops import colour_jitter
 from jaxpose.geometry import Camera
-from jaxpose.heatmaps import decode_to_image, make_decoder
+from jaxpose.heatmaps import decode_to_image, make_decoder, output_maps
 from jaxpose.metrics.pose import kpec_score
 from jaxpose.pose import RefineConfig, ransac_pnp, salmpe_args, salmpe_jit
 from jaxpose.pose.sensitivity import salmpe_vjp
@@ -100,12 +100,12 @@ class FinetuneFns(NamedTuple):
 def finetune_fns(task: Task, hm: HeatmapConfig, decoder: str, augment: AugmentConfig) -> FinetuneFns:
     """The jitted parts 1 and 3 of a step (module docstring) for ``task``'s net, decoding with
     ``decoder`` (a differentiable one for the pose term)."""
-    return _finetune_fns(task.model, task.input_size, task.loss, decoder, hm.beta, hm.radius, augment)
+    return _finetune_fns(task.model, task.input_size, task.loss, decoder, hm.beta, hm.radius, hm.loss, hm.sigma, augment)
 
 
 @functools.lru_cache(maxsize=8)
 def _finetune_fns(model: nn.Module, input_size: int, heatmap_loss, decoder: str, beta: float, radius: int,
-                  augment: AugmentConfig) -> FinetuneFns:
+                  maps_loss: str, sigma: float, augment: AugmentConfig) -> FinetuneFns:
     decode = make_decoder(decoder, beta=beta, radius=radius)
 
     def outputs(params, state: TrainState, batch: dict, key):
@@ -114,7 +114,7 @@ def _finetune_fns(model: nn.Module, input_size: int, heatmap_loss, decoder: str,
         images = colour_jitter(key, to_input(batch["image"]), augment.brightness, augment.contrast)
         variables = {"params": params, "batch_stats": state.batch_stats}
         out, updates = model.apply(variables, images, train=True, mutable=["batch_stats"])
-        uv, conf = decode_to_image(decode, out, batch["affine"], input_size)
+        uv, conf = decode_to_image(decode, output_maps(out, maps_loss, sigma), batch["affine"], input_size)
         return (heatmap_loss(out, batch), uv), (conf, updates["batch_stats"])
 
     def forward(state, batch, key):

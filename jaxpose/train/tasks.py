@@ -29,6 +29,8 @@ from jaxpose.heatmaps import (
     heatmap_mse,
     input_to_heatmap,
     make_decoder,
+    output_maps,
+    softmax_kl,
 )
 from jaxpose.landmarks import landmark_boxes, project_landmarks
 from jaxpose.metrics.boxes import box_iou
@@ -93,7 +95,8 @@ def _crop_sample(ds: PoseDataset, truth: Truth, i: int, box, size: int, margin: 
 # compiled train step (jaxpose.train.loop keys its cache on the loss).
 @dataclasses.dataclass(frozen=True)
 class LandmarkLoss:
-    """Eq. (2) on Gaussian targets, plus ``coord_weight`` x the decoded points' L1 error."""
+    """Eq. (2) (or ``softmax_kl``) on Gaussian targets, plus ``coord_weight`` x the decoded
+    points' L1 error."""
 
     input_size: int
     heatmaps: HeatmapConfig
@@ -103,9 +106,11 @@ class LandmarkLoss:
         centres = input_to_heatmap(batch["uv"], self.input_size / out.shape[2])
         target = gaussian_heatmaps(centres, out.shape[1], out.shape[2], hm.sigma)
         weight = batch["weight"] * batch["valid"][:, None]
-        value = heatmap_mse(out, target.astype(out.dtype), weight)
+        target = target.astype(out.dtype)
+        value = softmax_kl(out, target, weight) if hm.loss == "softmax_kl" else heatmap_mse(out, target, weight)
         if hm.coord_weight:
-            value = value + hm.coord_weight * coordinate_l1(config_decoder(hm)(out), centres, weight)
+            uv = config_decoder(hm)(output_maps(out, hm.loss, hm.sigma))
+            value = value + hm.coord_weight * coordinate_l1(uv, centres, weight)
         return value
 
 
@@ -174,10 +179,13 @@ def predictor(task: Task, cfg: Config, ensemble: bool = False):
 def _predictor(name: str, model: nn.Module, input_size: int, hm: HeatmapConfig, radius: int, ensemble: bool):
     """Cached on what the prediction depends on: crops from other boxes reuse the compilation."""
 
+    # The landmark net's raw output becomes heatmaps per model, before any ensemble average.
+    to_maps = (lambda out: output_maps(out, hm.loss, hm.sigma)) if name == "landmarks" else (lambda out: out)
+
     def forward(variables, images):
         if ensemble:
-            return ensemble_heatmaps(model, variables, to_input(images))
-        return model.apply(variables, to_input(images), train=False)
+            return ensemble_heatmaps(model, variables, to_input(images), to_maps)
+        return to_maps(model.apply(variables, to_input(images), train=False))
 
     if name == "landmarks":
         decoder = config_decoder(hm)
