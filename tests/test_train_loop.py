@@ -14,7 +14,7 @@ from jaxpose.data.synthetic import write_dataset
 from jaxpose.data.tango import TANGO_LANDMARKS
 from jaxpose.errors import JaxposeInputError
 from jaxpose.models import init_variables
-from jaxpose.train.checkpoint import Checkpoints
+from jaxpose.train.checkpoint import Checkpoints, config_differences
 from jaxpose.train.config import HeatmapConfig, ModelConfig, TrainConfig
 from jaxpose.train.ensemble import ensemble_heatmaps, stack_variables
 from jaxpose.train.loader import Loader
@@ -184,3 +184,11 @@ def test_cosine_schedule_warms_up_then_decays_to_zero():
     assert values[0] == 0.0 and values[10] == pytest.approx(1e-3)
     assert np.all(np.diff(values[:11]) > 0) and np.all(np.diff(values[10:]) < 0)
     assert values[25] == pytest.approx(0.5e-3, rel=1e-5) and values[40] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_a_field_added_since_the_checkpoint_at_its_default_is_no_difference():
+    current = {"train": config_to_dict(Config())["train"]}
+    older = {"train": {k: v for k, v in current["train"].items() if k != "warmup_epochs"}}
+    assert config_differences(older, current) == []
+    changed = {"train": {**current["train"], "warmup_epochs": 2.0}}
+    assert config_differences(older, changed) == ["train.warmup_epochs: checkpoint has '<absent>', this run has 2.0"]

@@ -14,6 +14,7 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
+from jaxpose.config import Config, config_to_dict
 from jaxpose.errors import JaxposeInputError
 from jaxpose.train.config import RUNTIME_FIELDS
 
@@ -29,7 +30,13 @@ def flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
 
 
 def config_differences(saved: dict, current: dict) -> list[str]:
+    """The settings that differ. A field absent from ``saved`` and at its default in
+    ``current`` is not a difference: it was added since, and defaults keep the old behaviour."""
     a, b = flatten(saved), flatten(current)
+    defaults = flatten(config_to_dict(Config()))
+    for k in set(b) - set(a):
+        if k in defaults and b[k] == defaults[k]:
+            a[k] = b[k]
     keys = sorted(set(a) | set(b))
     return [
         f"{k}: checkpoint has {a.get(k, '<absent>')!r}, this run has {b.get(k, '<absent>')!r}"
