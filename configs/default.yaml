@@ -35,6 +35,7 @@ heatmaps:
   input_size: 768
   margin: 1.25
   sigma: 2.0
+  loss: mse
   decoder: argmax_quarter
   beta: 1.0
   radius: 6
@@ -68,6 +69,8 @@ detector:
     - 120
     - 170
     lr_factor: 0.1
+    lr_schedule: step
+    warmup_epochs: 0.0
     augment:
       scale_sigma: 0.25
       scale_max: 0.25
@@ -96,6 +99,8 @@ train:
   - 120
   - 170
   lr_factor: 0.1
+  lr_schedule: step
+  warmup_epochs: 0.0
   augment:
     scale_sigma: 0.25
     scale_max: 0.25
@@ -124,6 +129,7 @@ pose:
   t_max: 10
   confidence_gate: false
   gate_confidence: 0.8
+  mask_softness_px: 0.0
   huber_scale: delta
   confidence_weighting: false
   max_lm_steps: 3

@@ -2,13 +2,17 @@ import json
 from pathlib import Path
 
 import pytest
+import yaml
 
 from jaxpose.config import Config, config_to_dict, load_config, parse_overrides
 from jaxpose.errors import JaxposeInputError
 
 
 def test_default_yaml_spells_out_the_defaults():
-    assert load_config(Path(__file__).parents[1] / "configs" / "default.yaml") == Config()
+    path = Path(__file__).parents[1] / "configs" / "default.yaml"
+    assert load_config(path) == Config()
+    # Every field written out, not only equal: a field missing from the file also loads as its default.
+    assert yaml.safe_load(path.read_text()) == json.loads(json.dumps(config_to_dict(Config())))
 
 
 def test_file_then_overrides(tmp_path):
