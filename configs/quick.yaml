@@ -16,35 +16,41 @@ model:
   stage1_blocks: 1
   stage_modules: [1, 1, 1]
   stage_blocks: [2, 2, 2]
-  head: quarter
+  # All branches feed the heatmaps (HRNetV2), not the 16-channel top one alone. 10-epoch
+  # probes (fold 1, ground-truth boxes, median): 11.6 px vs 13.2 px (the same time).
+  head: concat
   # 20 epochs, fold 1, ground-truth boxes: 8.9 px median with He, 12.8 px with the official init.
   init: he
 heatmaps:
   input_size: 128
   margin: 1.25
-  # sigma 3 / radius 6 with train.batch_size 8 and rotation p 0.3, measured together:
-  # 25.8 vs 27.9 px median after 5 epochs (sigma 1.5, radius 4, batch 16, p 0.6).
-  sigma: 3.0
+  # Spatial-softmax KL instead of eq. (2)'s MSE, with a sharper target. 10-epoch probes with the
+  # concat head and no rotation: sigma 3 / 2 / 1.5 / 1: 12.2 / 10.7 / 10.2 / 11.7 px (MSE,
+  # sigma 3, top-branch head, rotation p 0.3: 13.2 px; two seeds 13.2 and 13.3).
+  loss: softmax_kl
+  sigma: 1.5
   decoder: soft_argmax_window
-  radius: 6
+  radius: 3  # 2 sigma
   # A second pass on the box of the first pass's landmarks: fold 1 (He init, 20 epochs, the
   # width-8 detector's boxes): 20.7 px median with one pass, 16.8 with two, 16.3 with three.
   recrop: 1
 train:
   seed: 0
   fold: 1
-  # Fold 1, ground-truth boxes: 7.2 px median after 30 epochs (539 s, nothing else running),
-  # 8.9 px after 20 (397 s).
-  epochs: 30
+  # MSE, sigma 3, top-branch head, rotation p 0.3 (the previous quick config), fold 1,
+  # ground-truth boxes: 7.2 px median after 30 epochs (539 s, nothing else running), 8.9 after 20.
+  epochs: 27
   batch_size: 8  # twice the updates per epoch
   lr: 0.002
-  lr_step_epochs: [23, 28]
+  lr_step_epochs: [21, 25]
   checkpoint_every: 400
   workers: 2
   prefetch: 4
   log_every: 20
   augment:
-    rotation_prob: 0.3  # fewer rotated crops for the small net (measured together with sigma 3 / batch 8)
+    # No in-plane rotation: poses are already random over SO(3). 10-epoch probes (KL, concat head,
+    # sigma 2): 10.7 px with p 0 vs 11.3 with p 0.3.
+    rotation_prob: 0.0
     brightness: 0.05  # dark images (satellite pixels mostly 0.1-0.2): a -0.2 shift clips much of it to black
 detector:
   model:
@@ -64,10 +70,12 @@ detector:
   train:
     seed: 0
     fold: 1
-    epochs: 12
+    # 10 epochs, not 12: the landmark net's concat head and KL loss made it 28% slower
+    # (690 s for 30 epochs), and the two must train in 15 minutes together.
+    epochs: 10
     batch_size: 16
     lr: 0.002
-    lr_step_epochs: [10]
+    lr_step_epochs: [8]
     checkpoint_every: 200
     workers: 2
     prefetch: 4
