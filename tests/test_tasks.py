@@ -55,15 +55,20 @@ def test_coordinate_weight_needs_a_differentiable_decoder(tiny):
         landmark_task(ds, TANGO_LANDMARKS, bad, truth)
 
 
-def test_coordinate_weight_adds_the_l1_of_the_decoded_points(tiny):
-    cfg, ds, truth = tiny
-    rng = np.random.default_rng(0)
-    out = jnp.asarray(rng.uniform(0, 1, (2, 16, 16, len(TANGO_LANDMARKS))))
-    batch = {
+def _window_batch(rng: np.random.Generator) -> dict:
+    """Two images' landmarks in a 64-px window, some of them without weight."""
+    return {
         "uv": jnp.asarray(rng.uniform(5, 58, (2, len(TANGO_LANDMARKS), 2))),
         "weight": jnp.asarray(rng.integers(0, 2, (2, len(TANGO_LANDMARKS))), jnp.float64),
         "valid": jnp.ones(2),
     }
+
+
+def test_coordinate_weight_adds_the_l1_of_the_decoded_points(tiny):
+    cfg, ds, truth = tiny
+    rng = np.random.default_rng(0)
+    out = jnp.asarray(rng.uniform(0, 1, (2, 16, 16, len(TANGO_LANDMARKS))))
+    batch = _window_batch(rng)
     plain = landmark_task(ds, TANGO_LANDMARKS, cfg, truth).loss(out, batch)
     mixed = landmark_task(ds, TANGO_LANDMARKS, _with_heatmaps(cfg, coord_weight=0.5), truth).loss(out, batch)
     centres = input_to_heatmap(batch["uv"], 4.0)
@@ -79,11 +84,7 @@ def test_softmax_kl_loss_and_its_coordinate_term_read_the_softmax_maps(tiny):
     cfg = _with_heatmaps(cfg, loss="softmax_kl", coord_weight=0.5)
     rng = np.random.default_rng(1)
     out = jnp.asarray(rng.normal(0, 2, (2, 16, 16, len(TANGO_LANDMARKS))))
-    batch = {
-        "uv": jnp.asarray(rng.uniform(5, 58, (2, len(TANGO_LANDMARKS), 2))),
-        "weight": jnp.asarray(rng.integers(0, 2, (2, len(TANGO_LANDMARKS))), jnp.float64),
-        "valid": jnp.ones(2),
-    }
+    batch = _window_batch(rng)
     centres = input_to_heatmap(batch["uv"], 4.0)
     target = gaussian_heatmaps(centres, 16, 16, cfg.heatmaps.sigma)
     uv = soft_argmax(softmax_maps(out, cfg.heatmaps.sigma), radius=cfg.heatmaps.radius)
