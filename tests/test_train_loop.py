@@ -192,3 +192,10 @@ def test_a_field_added_since_the_checkpoint_at_its_default_is_no_difference():
     assert config_differences(older, current) == []
     changed = {"train": {**current["train"], "warmup_epochs": 2.0}}
     assert config_differences(older, changed) == ["train.warmup_epochs: checkpoint has '<absent>', this run has 2.0"]
+
+
+def test_step_drops_inside_the_warm_up_all_apply_at_its_end():
+    s = lr_schedule(TrainConfig(epochs=4, lr=1e-3, lr_step_epochs=(0.2, 0.4), lr_factor=0.1, warmup_epochs=1), 10)
+    assert [float(s(i)) for i in (5, 10, 39)] == pytest.approx([5e-4, 1e-5, 1e-5])
+    # Without a warm-up a cosine run starts at the full rate.
+    assert float(lr_schedule(TrainConfig(epochs=4, lr=1e-3, lr_schedule="cosine"), 10)(0)) == pytest.approx(1e-3)

@@ -65,8 +65,12 @@ def _schedule(
     if kind == "cosine":
         # warmup_cosine_decay_schedule counts its decay steps from 0, warm-up included.
         return optax.warmup_cosine_decay_schedule(0.0, lr, warmup, max(total, warmup + 1))
-    # join_schedules restarts the step count at the warm-up's end: shift the boundaries by it.
-    steps = optax.piecewise_constant_schedule(lr, {max(b - warmup, 0): factor for b in boundaries})
+    # join_schedules restarts the step count at the warm-up's end: shift the boundaries by it
+    # (drops inside the warm-up all apply at its end).
+    shifted: dict[int, float] = {}
+    for b in boundaries:
+        shifted[max(b - warmup, 0)] = shifted.get(max(b - warmup, 0), 1.0) * factor
+    steps = optax.piecewise_constant_schedule(lr, shifted)
     if not warmup:
         return steps
     return optax.join_schedules([optax.linear_schedule(0.0, lr, warmup), steps], [warmup])
