@@ -17,7 +17,8 @@ model:
   stage_modules: [1, 1, 1]
   stage_blocks: [2, 2, 2]
   # All branches feed the heatmaps (HRNetV2), not the 16-channel top one alone. 10-epoch
-  # probes (fold 1, ground-truth boxes, median): 11.6 px vs 13.2 px (the same time).
+  # probes (fold 1, ground-truth boxes, median): 11.6 px vs 13.2 px. Cost: forward+backward
+  # 46 vs 50 images/s alone; with the KL loss the landmark net trains 28% slower than before.
   head: concat
   # 20 epochs, fold 1, ground-truth boxes: 8.9 px median with He, 12.8 px with the official init.
   init: he
