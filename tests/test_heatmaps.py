@@ -12,6 +12,7 @@ from jaxpose.heatmaps import (
     dark,
     decode_to_image,
     gaussian_heatmaps,
+    heatmap_loss,
     heatmap_mse,
     input_to_heatmap,
     make_decoder,
@@ -179,3 +180,8 @@ def test_softmax_maps_peak_near_one_and_decode_like_the_targets(peaks, sigma):
     assert output_maps(out, "mse", sigma) is out
     with pytest.raises(ValueError, match="softmax_kl"):
         output_maps(out, "l2", sigma)
+    v = jnp.ones(c.shape[:2])
+    assert float(heatmap_loss("softmax_kl", out, maps[sigma], v)) == float(softmax_kl(out, maps[sigma], v))
+    assert float(heatmap_loss("mse", out, maps[sigma], v)) == float(heatmap_mse(out, maps[sigma], v))
+    with pytest.raises(ValueError, match="mse"):
+        heatmap_loss("l2", out, maps[sigma], v)

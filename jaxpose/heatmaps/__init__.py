@@ -9,7 +9,15 @@ from jaxpose.heatmaps.decoders import (
     peak_confidence,
     soft_argmax,
 )
-from jaxpose.heatmaps.loss import HEATMAP_LOSSES, coordinate_l1, heatmap_mse, output_maps, softmax_kl, softmax_maps
+from jaxpose.heatmaps.loss import (
+    HEATMAP_LOSSES,
+    coordinate_l1,
+    heatmap_loss,
+    heatmap_mse,
+    output_maps,
+    softmax_kl,
+    softmax_maps,
+)
 from jaxpose.heatmaps.targets import gaussian_heatmaps, heatmap_to_input, input_to_heatmap
 
 __all__ = [
@@ -20,6 +28,7 @@ __all__ = [
     "dark",
     "decode_to_image",
     "gaussian_heatmaps",
+    "heatmap_loss",
     "heatmap_mse",
     "heatmap_to_input",
     "input_to_heatmap",

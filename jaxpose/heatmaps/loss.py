@@ -65,8 +65,20 @@ def softmax_maps(logits: Float[Array, "b h w k"], sigma: float) -> Float[Array, 
 HEATMAP_LOSSES = ("mse", "softmax_kl")
 
 
-def output_maps(out: Float[Array, "b h w k"], loss: str, sigma: float) -> Float[Array, "b h w k"]:
-    """The heatmaps that a net trained with ``loss`` predicts from its raw output ``out``."""
+def _check_loss(loss: str) -> None:
     if loss not in HEATMAP_LOSSES:
         raise ValueError(f"unknown heatmap loss {loss!r}; valid: {list(HEATMAP_LOSSES)}")
+
+
+def heatmap_loss(
+    loss: str, out: Float[Array, "b h w k"], target: Float[Array, "b h w k"], weight: Float[Array, "b k"]
+) -> Float[Array, ""]:
+    """The heatmap loss called ``loss`` of the net's raw output against Gaussian targets."""
+    _check_loss(loss)
+    return softmax_kl(out, target, weight) if loss == "softmax_kl" else heatmap_mse(out, target, weight)
+
+
+def output_maps(out: Float[Array, "b h w k"], loss: str, sigma: float) -> Float[Array, "b h w k"]:
+    """The heatmaps that a net trained with ``loss`` predicts from its raw output ``out``."""
+    _check_loss(loss)
     return softmax_maps(out, sigma) if loss == "softmax_kl" else out

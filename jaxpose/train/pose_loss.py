@@ -100,13 +100,13 @@ class FinetuneFns(NamedTuple):
 def finetune_fns(task: Task, hm: HeatmapConfig, decoder: str, augment: AugmentConfig) -> FinetuneFns:
     """The jitted parts 1 and 3 of a step (module docstring) for ``task``'s net, decoding with
     ``decoder`` (a differentiable one for the pose term)."""
-    return _finetune_fns(task.model, task.input_size, task.loss, decoder, hm.beta, hm.radius, hm.loss, hm.sigma, augment)
+    return _finetune_fns(task.model, task.input_size, task.loss, decoder, hm, augment)
 
 
 @functools.lru_cache(maxsize=8)
-def _finetune_fns(model: nn.Module, input_size: int, heatmap_loss, decoder: str, beta: float, radius: int,
-                  maps_loss: str, sigma: float, augment: AugmentConfig) -> FinetuneFns:
-    decode = make_decoder(decoder, beta=beta, radius=radius)
+def _finetune_fns(model: nn.Module, input_size: int, heatmap_loss, decoder: str, hm: HeatmapConfig,
+                  augment: AugmentConfig) -> FinetuneFns:
+    decode = make_decoder(decoder, beta=hm.beta, radius=hm.radius)
 
     def outputs(params, state: TrainState, batch: dict, key):
         # As the training step: the same colour jitter from (key, step), BN in training mode.
@@ -114,7 +114,7 @@ def _finetune_fns(model: nn.Module, input_size: int, heatmap_loss, decoder: str,
         images = colour_jitter(key, to_input(batch["image"]), augment.brightness, augment.contrast)
         variables = {"params": params, "batch_stats": state.batch_stats}
         out, updates = model.apply(variables, images, train=True, mutable=["batch_stats"])
-        uv, conf = decode_to_image(decode, output_maps(out, maps_loss, sigma), batch["affine"], input_size)
+        uv, conf = decode_to_image(decode, output_maps(out, hm.loss, hm.sigma), batch["affine"], input_size)
         return (heatmap_loss(out, batch), uv), (conf, updates["batch_stats"])
 
     def forward(state, batch, key):

@@ -68,8 +68,8 @@ def _schedule(
     # join_schedules restarts the step count at the warm-up's end: shift the boundaries by it
     # (drops inside the warm-up all apply at its end).
     shifted: dict[int, float] = {}
-    for b in boundaries:
-        shifted[max(b - warmup, 0)] = shifted.get(max(b - warmup, 0), 1.0) * factor
+    for b in (max(b - warmup, 0) for b in boundaries):
+        shifted[b] = shifted.get(b, 1.0) * factor
     steps = optax.piecewise_constant_schedule(lr, shifted)
     if not warmup:
         return steps

@@ -26,11 +26,10 @@ from jaxpose.heatmaps import (
     coordinate_l1,
     decode_to_image,
     gaussian_heatmaps,
-    heatmap_mse,
+    heatmap_loss,
     input_to_heatmap,
     make_decoder,
     output_maps,
-    softmax_kl,
 )
 from jaxpose.landmarks import landmark_boxes, project_landmarks
 from jaxpose.metrics.boxes import box_iou
@@ -104,10 +103,9 @@ class LandmarkLoss:
     def __call__(self, out: Float[Array, "b h w k"], batch: dict) -> Float[Array, ""]:
         hm = self.heatmaps
         centres = input_to_heatmap(batch["uv"], self.input_size / out.shape[2])
-        target = gaussian_heatmaps(centres, out.shape[1], out.shape[2], hm.sigma)
+        target = gaussian_heatmaps(centres, out.shape[1], out.shape[2], hm.sigma).astype(out.dtype)
         weight = batch["weight"] * batch["valid"][:, None]
-        target = target.astype(out.dtype)
-        value = softmax_kl(out, target, weight) if hm.loss == "softmax_kl" else heatmap_mse(out, target, weight)
+        value = heatmap_loss(hm.loss, out, target, weight)
         if hm.coord_weight:
             uv = config_decoder(hm)(output_maps(out, hm.loss, hm.sigma))
             value = value + hm.coord_weight * coordinate_l1(uv, centres, weight)
