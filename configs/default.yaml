@@ -17,6 +17,7 @@ landmarks:
   max_steps: 200
 model:
   width: 32
+  stem_channels: 64
   stage1_planes: 64
   stage1_blocks: 4
   stage_modules:
@@ -29,6 +30,7 @@ model:
   - 4
   head: full
   head_channels: 32
+  upsample: 0
   init: official
   dtype: float32
 heatmaps:
@@ -45,6 +47,7 @@ heatmaps:
 detector:
   model:
     width: 18
+    stem_channels: 64
     stage1_planes: 64
     stage1_blocks: 4
     stage_modules:
@@ -57,6 +60,7 @@ detector:
     - 4
     head: quarter
     head_channels: 32
+    upsample: 0
     init: official
     dtype: float32
   train:

@@ -24,10 +24,32 @@ def test_parameter_count_matches_official(width, millions):
     assert round(_n_params(shapes["params"]) / 1e6, 1) == millions
 
 
+
+@pytest.mark.parametrize("stem", [16, 32])
+def test_stem_channels_change_only_the_stem_and_stage1_inputs(stem):
+    # Stem conv 3x3x1xc + BN, conv 3x3xcxc + BN, then the first bottleneck reads c channels:
+    # its 1x1 reduce to planes, and a 1x1 downsample + BN to 4 planes unless c is already that.
+    def count(c):
+        model = hrnet_small(n_out=5, width=8, stem_channels=c)
+        return _n_params(jax.eval_shape(lambda: model.init(jax.random.key(0), jnp.zeros((1, 64, 64, 1))))["params"])
+
+    planes = 16  # hrnet_small's stage1_planes
+
+    def stem_params(c):
+        downsample = 0 if c == 4 * planes else c * 4 * planes + 2 * 4 * planes
+        return 9 * c + 2 * c + 9 * c * c + 2 * c + c * planes + downsample
+
+    assert count(64) - count(stem) == stem_params(64) - stem_params(stem)
+
 # The full and concat heads are tested on a two-stage net: the stages are covered by
 # "quarter", and each distinct network costs a compilation.
 TWO_STAGES = dict(head_channels=8, stage_modules=(1,), stage_blocks=(1,))
-SMALL = {"quarter": dict(head="quarter"), "full": dict(head="full", **TWO_STAGES), "concat": dict(head="concat", **TWO_STAGES)}
+SMALL = {
+    "quarter": dict(head="quarter"),
+    "full": dict(head="full", **TWO_STAGES),
+    "concat": dict(head="concat", **TWO_STAGES),
+    "concat_up1": dict(head="concat", upsample=1, **TWO_STAGES),
+}
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +71,7 @@ def small():
     return x, out
 
 
-@pytest.mark.parametrize("head, side", [("quarter", 16), ("full", 64), ("concat", 16)])
+@pytest.mark.parametrize("head, side", [("quarter", 16), ("full", 64), ("concat", 16), ("concat_up1", 32)])
 def test_output_shapes(small, head, side):
     y = small[1][head][2]
     assert y.shape == (2, side, side, 5) and y.dtype == jnp.float32
@@ -62,7 +84,14 @@ def test_input_not_multiple_of_32_is_an_error(small):
         model.apply(variables, x[:, :48])
 
 
-@pytest.mark.parametrize("head", ["quarter", "full", "concat"])
+@pytest.mark.parametrize("head, upsample", [("full", 1), ("concat", -1)])
+def test_bad_upsample_is_an_error(head, upsample):
+    model = hrnet_small(n_out=5, head=head, upsample=upsample)
+    with pytest.raises(ValueError, match="upsample"):
+        jax.eval_shape(model.init, jax.random.key(0), jnp.zeros((1, 64, 64, 1)))
+
+
+@pytest.mark.parametrize("head", list(SMALL))
 def test_gradients_reach_every_parameter(small, head):
     grads = small[1][head][3]
     flat = jax.tree_util.tree_flatten_with_path(grads)[0]

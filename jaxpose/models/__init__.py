@@ -18,12 +18,14 @@ def build_hrnet(cfg: "ModelConfig", n_out: int) -> HRNet:
     return HRNet(
         n_out=n_out,
         width=cfg.width,
+        stem_channels=cfg.stem_channels,
         stage1_planes=cfg.stage1_planes,
         stage1_blocks=cfg.stage1_blocks,
         stage_modules=cfg.stage_modules,
         stage_blocks=cfg.stage_blocks,
         head=cfg.head,
         head_channels=cfg.head_channels,
+        upsample=cfg.upsample,
         dtype=jnp.dtype(cfg.dtype),
     )
 

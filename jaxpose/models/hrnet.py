@@ -129,21 +129,27 @@ class HRNet(nn.Module):
 
     n_out: int
     width: int = 32
+    stem_channels: int = 64
     stage1_planes: int = 64
     stage1_blocks: int = 4
     stage_modules: Sequence[int] = (1, 4, 3)  # stages 2, 3, 4
     stage_blocks: Sequence[int] = (4, 4, 4)
     head: Literal["quarter", "full", "concat"] = "quarter"
     head_channels: int = 32  # features of the full-resolution and concat heads
+    # Stride-2 transposed convs ending the quarter / concat head, each doubling the heatmap
+    # side (1: heatmaps at 1/2 of the input); the last emits the maps. "full" has its own two.
+    upsample: int = 0
     dtype: jnp.dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x: Float[Array, "b h w c"], train: bool = False) -> Float[Array, "b ho wo k"]:
         if x.shape[1] % INPUT_MULTIPLE or x.shape[2] % INPUT_MULTIPLE:
             raise ValueError(f"HRNet input {x.shape[1]}x{x.shape[2]} must be a multiple of {INPUT_MULTIPLE}")
+        if self.upsample < 0 or (self.upsample and self.head == "full"):
+            raise ValueError(f"HRNet upsample = {self.upsample}: needs 0 <= upsample, and 0 with the full head")
         x = x.astype(self.dtype)
-        x = ConvBN(64, stride=2, dtype=self.dtype)(x, train)
-        x = ConvBN(64, stride=2, dtype=self.dtype)(x, train)
+        x = ConvBN(self.stem_channels, stride=2, dtype=self.dtype)(x, train)
+        x = ConvBN(self.stem_channels, stride=2, dtype=self.dtype)(x, train)
         for _ in range(self.stage1_blocks):
             x = Bottleneck(self.stage1_planes, dtype=self.dtype)(x, train)
         xs = [x]
@@ -161,6 +167,10 @@ class HRNet(nn.Module):
         if self.head == "full":
             y = nn.relu(nn.Conv(self.head_channels, (1, 1), dtype=self.dtype)(y))
             y = nn.relu(self._up2(self.head_channels, y))
+            y = self._up2(self.n_out, y)
+        elif self.upsample:
+            for i in range(self.upsample - 1):
+                y = nn.relu(self._up2(self.head_channels, y))
             y = self._up2(self.n_out, y)
         else:
             y = nn.Conv(self.n_out, (1, 1), dtype=self.dtype)(y)

@@ -13,6 +13,7 @@ from jaxpose.errors import JaxposeInputError
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     width: int = 32  # channels of the highest-resolution branch (18, 32, 48 official)
+    stem_channels: int = 64  # of the two stride-2 stem convs (64 official)
     stage1_planes: int = 64
     stage1_blocks: int = 4
     stage_modules: tuple[int, ...] = (1, 4, 3)  # modules of stages 2, 3, 4
@@ -20,6 +21,7 @@ class ModelConfig:
     # full: the paper's input-resolution heatmaps; concat: HRNetV2's all-branch features, 1/4 res
     head: Literal["quarter", "full", "concat"] = "full"
     head_channels: int = 32
+    upsample: int = 0  # stride-2 transposed convs ending a quarter / concat head (1: maps at 1/2)
     # Kernel initialisation: the official N(0, 0.001), or He (faster from scratch on small data).
     init: Literal["official", "he"] = "official"
     dtype: Literal["float32", "bfloat16"] = "float32"
