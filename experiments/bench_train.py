@@ -3,6 +3,11 @@
 
     python -m experiments.bench_train [--batch 4] [--iters 5]
     python -m experiments.bench_train --params-only --config configs/quick.yaml   # {"params": N}
+    python -m experiments.bench_train --train-step --config configs/quick.yaml [--set model.stem_channels=64]
+
+``--train-step`` times the config's own jitted train steps (landmark net and detector, at
+their ``batch_size``, on random batches): the median images/s of ``--repeats`` timed runs of
+``--iters`` steps each, after a compiling warm-up.
 
 The official W32 is 7.1 GMACs (14.2 GFLOPs) at 256x192 with 17 joints; that case is
 reported too, to check the topology against it.
@@ -17,10 +22,14 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxpose.config import add_config_arguments, load_config
 from jaxpose.data.tango import TANGO_LANDMARKS
 from jaxpose.models import DETECTOR_OUTPUTS, HRNet, build_hrnet, init_variables
+from jaxpose.train.loop import initial_state, make_train_step
+from jaxpose.train.sharding import batch_mesh, put_batch
+from jaxpose.train.tasks import detector_training, landmark_training
 
 
 def n_params(model, input_shape) -> int:
@@ -73,18 +82,58 @@ def bench_w32(batch: int, iters: int) -> dict:
     }
 
 
+def train_step_images_per_s(task, train_cfg, iters: int, repeats: int) -> dict:
+    """Median images/s of the task's train step over ``repeats`` runs of ``iters`` steps."""
+    mesh = batch_mesh()
+    n, side = train_cfg.batch_size, task.input_size
+    rng = np.random.default_rng(0)
+    k = task.model.n_out if task.name == "landmarks" else len(TANGO_LANDMARKS)
+    batch = put_batch(
+        {
+            "image": rng.integers(0, 256, (n, side, side), dtype=np.uint8),
+            "uv": rng.uniform(0.2 * side, 0.8 * side, (n, k, 2)).astype(np.float32),
+            "weight": np.ones((n, k), np.float32),
+            "valid": np.ones(n, np.float32),
+        },
+        mesh,
+    )
+    state = initial_state(task, train_cfg, steps_per_epoch=100)
+    step = make_train_step(task, train_cfg.augment, mesh)
+    key = jax.random.key(0)
+    state, loss = step(state, batch, key)  # compile
+    jax.block_until_ready(loss)
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(iters):
+            state, loss = step(state, batch, key)
+        jax.block_until_ready(loss)
+        runs.append(n * iters / (time.perf_counter() - t0))
+    return {"images_per_s": float(np.median(runs)), "runs": [round(r, 2) for r in runs], "batch": n, "input": side}
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(prog="python -m experiments.bench_train", description=__doc__.split("\n\n")[0])
     add_config_arguments(p)
     p.add_argument("--params-only", action="store_true", help='print {"params": N} of the config\'s landmark model')
+    p.add_argument("--train-step", action="store_true", help="time the config's landmark and detector train steps")
     p.add_argument("--batch", type=int, default=4)
     p.add_argument("--iters", type=int, default=5)
+    p.add_argument("--repeats", type=int, default=5, help="timed runs per train step (--train-step)")
     args = p.parse_args(argv)
     cfg = load_config(args.config, args.overrides)
     side = cfg.heatmaps.input_size
     landmark_params = n_params(build_hrnet(cfg.model, len(TANGO_LANDMARKS)), (1, side, side, 1))
     if args.params_only:
         report = {"params": landmark_params}
+    elif args.train_step:
+        report = {
+            "devices": [str(d) for d in jax.devices()],
+            "landmark_net": train_step_images_per_s(
+                landmark_training(cfg, len(TANGO_LANDMARKS)), cfg.train, args.iters, args.repeats
+            ),
+            "detector": train_step_images_per_s(detector_training(cfg), cfg.detector.train, args.iters, args.repeats),
+        }
     else:
         det = cfg.detector
         report = {

@@ -141,15 +141,21 @@ def landmark_task(
         jitter = CropJitter() if rng is None else sample_jitter(rng, cfg.train.augment)
         return _crop_sample(ds, truth, i, boxes[i], size, hm.margin, jitter)
 
+    return landmark_training(cfg, len(points), sample, truth)
+
+
+def landmark_training(cfg: Config, n_landmarks: int, sample: SampleFn | None = None, truth: Truth | None = None) -> Task:
+    """The landmark net's model, loss and augmentation (``sample`` and ``truth`` may be None
+    where nothing is loaded, as in the throughput benchmark)."""
+    hm = cfg.heatmaps
     if hm.coord_weight and hm.decoder not in DIFFERENTIABLE_DECODERS:
         raise JaxposeInputError(
             f"heatmaps.coord_weight = {hm.coord_weight} needs a differentiable heatmaps.decoder "
             f"({', '.join(DIFFERENTIABLE_DECODERS)}), not {hm.decoder!r}"
         )
-    loss = LandmarkLoss(size, hm)
-
-    model = build_hrnet(cfg.model, len(points))
-    return Task("landmarks", model, size, sample, loss, cfg.train.augment, truth, cfg.model.init)
+    model = build_hrnet(cfg.model, n_landmarks)
+    loss = LandmarkLoss(hm.input_size, hm)
+    return Task("landmarks", model, hm.input_size, sample, loss, cfg.train.augment, truth, cfg.model.init)
 
 
 def detector_task(ds: PoseDataset, cfg: Config, truth: Truth) -> Task:
@@ -162,9 +168,15 @@ def detector_task(ds: PoseDataset, cfg: Config, truth: Truth) -> Task:
         jitter = CropJitter() if rng is None else sample_jitter(rng, det.train.augment)
         return _crop_sample(ds, truth, i, full, size, 1.0, jitter)
 
-    loss = DetectorLoss(size, det.sigma, det.size_weight, cfg.landmarks.margin)
+    return detector_training(cfg, sample, truth)
+
+
+def detector_training(cfg: Config, sample: SampleFn | None = None, truth: Truth | None = None) -> Task:
+    """The detector's model, loss and augmentation (see ``landmark_training``)."""
+    det = cfg.detector
+    loss = DetectorLoss(det.input_size, det.sigma, det.size_weight, cfg.landmarks.margin)
     model = build_hrnet(det.model, DETECTOR_OUTPUTS)
-    return Task("detector", model, size, sample, loss, det.train.augment, truth, det.model.init)
+    return Task("detector", model, det.input_size, sample, loss, det.train.augment, truth, det.model.init)
 
 
 def predictor(task: Task, cfg: Config, ensemble: bool = False):
