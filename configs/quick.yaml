@@ -12,6 +12,9 @@ landmarks:
   margin: 0.1
 model:
   width: 16
+  # Half the official stem: train step 64 vs 52 images/s (bench_train --train-step, 2 cores,
+  # 1/4-resolution head); 27 epochs, fold 1, ground-truth boxes: 3.67 px median vs 3.97 with 64.
+  stem_channels: 32
   stage1_planes: 32
   stage1_blocks: 1
   stage_modules: [1, 1, 1]
@@ -20,21 +23,32 @@ model:
   # probes (fold 1, ground-truth boxes, median): 11.6 px vs 13.2 px. Cost: forward+backward
   # 46 vs 50 images/s alone; with the KL loss the landmark net trains 28% slower than before.
   head: concat
+  # Heatmaps at 1/2 of the input (64x64) from one stride-2 transposed conv, for 23% of the
+  # train step (50 vs 64 images/s). 27 epochs, stem 32, margin 1.15: 2.22 px median with
+  # sigma 1.5 (seed 1: 2.26), 2.60 px with sigma 2 (1/4 resolution, margin 1.25: 3.67 px;
+  # 1/2 with sigma 2 at margin 1.25: 3.33 px, with sigma 3: 4.10 px).
+  upsample: 1
   # 20 epochs, fold 1, ground-truth boxes: 8.9 px median with He, 12.8 px with the official init.
   init: he
 heatmaps:
   input_size: 128
-  margin: 1.25
-  # Spatial-softmax KL instead of eq. (2)'s MSE, with a sharper target. 10-epoch probes with the
-  # concat head and no rotation: sigma 3 / 2 / 1.5 / 1: 12.2 / 10.7 / 10.2 / 11.7 px (MSE,
+  # A tighter crop puts more heatmap pixels on the satellite (the scale jitter, 0.75-1.25, still
+  # varies it in training). 27 epochs, stem 32, 1/2 resolution, sigma 2, ground-truth boxes:
+  # 3.33 / 2.60 / 2.31 px at 1.25 / 1.15 / 1.05; but on the detector's boxes (two passes)
+  # 1.05 gives 5.81 px against 4.29 at 1.15: loose boxes cut landmarks off.
+  margin: 1.15
+  # Spatial-softmax KL instead of eq. (2)'s MSE, with a sharper target (sigma in heatmap pixels:
+  # 3 input pixels at 1/2 resolution). 10-epoch probes at 1/4 resolution with the concat head
+  # and no rotation: sigma 3 / 2 / 1.5 / 1: 12.2 / 10.7 / 10.2 / 11.7 px (MSE,
   # sigma 3, top-branch head, rotation p 0.3: 13.2 px; two seeds 13.2 and 13.3).
   loss: softmax_kl
   sigma: 1.5
   decoder: soft_argmax_window
   radius: 3  # 2 sigma
-  # A second pass on the box of the first pass's landmarks: fold 1 (He init, 20 epochs, the
-  # width-8 detector's boxes): 20.7 px median with one pass, 16.8 with two, 16.3 with three.
-  recrop: 1
+  # More passes on the box of the previous pass's landmarks: fold 1, this net on the detector's
+  # boxes: 7.41 px median with one pass, 4.31 with two, 3.78 with three (He init, 20 epochs, the
+  # width-8 detector's boxes: 20.7 / 16.8 / 16.3 px).
+  recrop: 2
 train:
   seed: 0
   fold: 1

@@ -7,7 +7,7 @@
 
 ``--train-step`` times the config's own jitted train steps (landmark net and detector, at
 their ``batch_size``, on random batches): the median images/s of ``--repeats`` timed runs of
-``--iters`` steps each, after a compiling warm-up.
+``--iters`` steps each, after an untimed warm-up run (compiling, and the first run after).
 
 The official W32 is 7.1 GMACs (14.2 GFLOPs) at 256x192 with 17 joints; that case is
 reported too, to check the topology against it.
@@ -100,7 +100,8 @@ def train_step_images_per_s(task, train_cfg, iters: int, repeats: int) -> dict:
     state = initial_state(task, train_cfg, steps_per_epoch=100)
     step = make_train_step(task, train_cfg.augment, mesh)
     key = jax.random.key(0)
-    state, loss = step(state, batch, key)  # compile
+    for _ in range(iters):  # compile, then one untimed run: the first after compiling is slow
+        state, loss = step(state, batch, key)
     jax.block_until_ready(loss)
     runs = []
     for _ in range(repeats):
