@@ -186,7 +186,10 @@ def build_config(cls: type[T], values: dict, where: str, base: Any = None) -> T:
             kwargs[name] = build_config(type(default), value, key, base=default)
         else:
             kwargs[name] = _coerce(value, hints[name], key)
-    return dataclasses.replace(base, **kwargs)
+    try:
+        return dataclasses.replace(base, **kwargs)
+    except JaxposeInputError as e:  # a section's own check (__post_init__): say which section
+        raise JaxposeInputError(f"{where}: {e}") from e
 
 
 def _set_path(tree: dict, dotted: str, value: Any) -> None:

@@ -26,6 +26,14 @@ class ModelConfig:
     init: Literal["official", "he"] = "official"
     dtype: Literal["float32", "bfloat16"] = "float32"
 
+    def __post_init__(self):
+        if not self.stem_channels >= 1:
+            raise JaxposeInputError(f"stem_channels must be >= 1, got {self.stem_channels!r}")
+        if not self.upsample >= 0 or (self.upsample and self.head == "full"):
+            raise JaxposeInputError(
+                f"upsample = {self.upsample!r}: must be >= 0, and 0 with head 'full' (which has its own two)"
+            )
+
 
 @dataclasses.dataclass(frozen=True)
 class HeatmapConfig:
