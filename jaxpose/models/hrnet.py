@@ -7,6 +7,8 @@ heatmap per landmark at 1/4 of the input resolution. ``head="full"`` adds the pa
 full-resolution head (1x1 conv + ReLU, then two stride-2 transposed convs); ``head="concat"``
 is HRNetV2's representation at 1/4 resolution (every branch upsampled and concatenated, then
 1x1 conv + BN + ReLU to ``head_channels``), so a narrow top branch is not the only input.
+``upsample=n`` ends a quarter or concat head with n stride-2 transposed convs instead of
+the 1x1 output conv (heatmaps at 1/2 of the input for n = 1).
 
 Where flax defaults differ from PyTorch the PyTorch choice is made explicitly: symmetric
 padding (k // 2 each side, so stride-2 convs sample the same pixels as PyTorch's, unlike
