@@ -70,7 +70,8 @@ train:
 detector:
   model:
     # Fold 1, 12 epochs: mean IoU 0.54 at width 16 (369 s under load 5), 0.43 at width 8
-    # (353 s), 0.44 at width 8 with input 192 (709 s).
+    # (353 s), 0.44 at width 8 with input 192 (709 s). The official 64-channel stem stays: with
+    # 32 channels, 10 epochs gave IoU 0.487 / 0.551 against 0.531 / 0.591.
     width: 16
     stage1_planes: 32
     stage1_blocks: 1
