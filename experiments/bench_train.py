@@ -87,7 +87,7 @@ def train_step_images_per_s(task, train_cfg, iters: int, repeats: int) -> dict:
     mesh = batch_mesh()
     n, side = train_cfg.batch_size, task.input_size
     rng = np.random.default_rng(0)
-    k = task.model.n_out if task.name == "landmarks" else len(TANGO_LANDMARKS)
+    k = len(TANGO_LANDMARKS)  # the landmark net's maps; the detector's boxes come from them too
     batch = put_batch(
         {
             "image": rng.integers(0, 256, (n, side, side), dtype=np.uint8),
@@ -124,9 +124,12 @@ def main(argv: list[str] | None = None) -> dict:
     args = p.parse_args(argv)
     cfg = load_config(args.config, args.overrides)
     side = cfg.heatmaps.input_size
-    landmark_params = n_params(build_hrnet(cfg.model, len(TANGO_LANDMARKS)), (1, side, side, 1))
+
+    def landmark_params() -> int:
+        return n_params(build_hrnet(cfg.model, len(TANGO_LANDMARKS)), (1, side, side, 1))
+
     if args.params_only:
-        report = {"params": landmark_params}
+        report = {"params": landmark_params()}
     elif args.train_step:
         report = {
             "devices": [str(d) for d in jax.devices()],
@@ -139,7 +142,7 @@ def main(argv: list[str] | None = None) -> dict:
         det = cfg.detector
         report = {
             "params": {
-                "landmark_model": landmark_params,
+                "landmark_model": landmark_params(),
                 "detector": n_params(build_hrnet(det.model, DETECTOR_OUTPUTS), (1, det.input_size, det.input_size, 1)),
                 "hrnet_w32_17_joints_official": n_params(HRNet(n_out=17, width=32, head="quarter"), (1, 256, 192, 3)),
                 "hrnet_w48_17_joints_official": n_params(HRNet(n_out=17, width=48, head="quarter"), (1, 256, 192, 3)),

@@ -126,6 +126,12 @@ class HRModule(nn.Module):
         return x
 
 
+def check_upsample(head: str, upsample: int) -> None:
+    """ValueError unless ``upsample`` suits ``head``: >= 0, and 0 with the full head."""
+    if not upsample >= 0 or (upsample and head == "full"):
+        raise ValueError(f"upsample = {upsample!r}: must be >= 0, and 0 with head 'full' (which has its own two)")
+
+
 class HRNet(nn.Module):
     """Landmark heatmaps (b, h, w, n_out): h, w = input / 4, or the input size with the full head."""
 
@@ -147,8 +153,7 @@ class HRNet(nn.Module):
     def __call__(self, x: Float[Array, "b h w c"], train: bool = False) -> Float[Array, "b ho wo k"]:
         if x.shape[1] % INPUT_MULTIPLE or x.shape[2] % INPUT_MULTIPLE:
             raise ValueError(f"HRNet input {x.shape[1]}x{x.shape[2]} must be a multiple of {INPUT_MULTIPLE}")
-        if self.upsample < 0 or (self.upsample and self.head == "full"):
-            raise ValueError(f"HRNet upsample = {self.upsample}: needs 0 <= upsample, and 0 with the full head")
+        check_upsample(self.head, self.upsample)
         x = x.astype(self.dtype)
         x = ConvBN(self.stem_channels, stride=2, dtype=self.dtype)(x, train)
         x = ConvBN(self.stem_channels, stride=2, dtype=self.dtype)(x, train)

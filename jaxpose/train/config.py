@@ -7,6 +7,7 @@ import dataclasses
 from typing import Literal
 
 from jaxpose.errors import JaxposeInputError
+from jaxpose.models.hrnet import check_upsample
 
 
 
@@ -29,10 +30,10 @@ class ModelConfig:
     def __post_init__(self):
         if not self.stem_channels >= 1:
             raise JaxposeInputError(f"stem_channels must be >= 1, got {self.stem_channels!r}")
-        if not self.upsample >= 0 or (self.upsample and self.head == "full"):
-            raise JaxposeInputError(
-                f"upsample = {self.upsample!r}: must be >= 0, and 0 with head 'full' (which has its own two)"
-            )
+        try:
+            check_upsample(self.head, self.upsample)
+        except ValueError as e:
+            raise JaxposeInputError(str(e)) from e
 
 
 @dataclasses.dataclass(frozen=True)
