@@ -90,6 +90,8 @@ detector:
     prefetch: 4
     log_every: 20
   input_size: 512
+  input_height: null
+  loss: mse
   sigma: 2.0
   size_weight: 0.02
   radius: 6

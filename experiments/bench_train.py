@@ -85,13 +85,13 @@ def bench_w32(batch: int, iters: int) -> dict:
 def train_step_images_per_s(task, train_cfg, iters: int, repeats: int) -> dict:
     """Median images/s of the task's train step over ``repeats`` runs of ``iters`` steps."""
     mesh = batch_mesh()
-    n, side = train_cfg.batch_size, task.input_size
+    n, (w, h) = train_cfg.batch_size, task.window
     rng = np.random.default_rng(0)
     k = len(TANGO_LANDMARKS)  # the landmark net's maps; the detector's boxes come from them too
     batch = put_batch(
         {
-            "image": rng.integers(0, 256, (n, side, side), dtype=np.uint8),
-            "uv": rng.uniform(0.2 * side, 0.8 * side, (n, k, 2)).astype(np.float32),
+            "image": rng.integers(0, 256, (n, h, w), dtype=np.uint8),
+            "uv": (rng.uniform(0.2, 0.8, (n, k, 2)) * [w, h]).astype(np.float32),
             "weight": np.ones((n, k), np.float32),
             "valid": np.ones(n, np.float32),
         },
@@ -110,7 +110,7 @@ def train_step_images_per_s(task, train_cfg, iters: int, repeats: int) -> dict:
             state, loss = step(state, batch, key)
         jax.block_until_ready(loss)
         runs.append(n * iters / (time.perf_counter() - t0))
-    return {"images_per_s": float(np.median(runs)), "runs": [round(r, 2) for r in runs], "batch": n, "input": side}
+    return {"images_per_s": float(np.median(runs)), "runs": [round(r, 2) for r in runs], "batch": n, "input": [w, h]}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> dict:
         report = {
             "params": {
                 "landmark_model": landmark_params(),
-                "detector": n_params(build_hrnet(det.model, DETECTOR_OUTPUTS), (1, det.input_size, det.input_size, 1)),
+                "detector": n_params(build_hrnet(det.model, DETECTOR_OUTPUTS), (1, det.window[1], det.window[0], 1)),
                 "hrnet_w32_17_joints_official": n_params(HRNet(n_out=17, width=32, head="quarter"), (1, 256, 192, 3)),
                 "hrnet_w48_17_joints_official": n_params(HRNet(n_out=17, width=48, head="quarter"), (1, 256, 192, 3)),
             },

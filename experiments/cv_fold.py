@@ -78,9 +78,11 @@ def check_config(cfg: Config, fold: int) -> None:
     """Errors that must stop the job before any generation or training."""
     if not 1 <= fold <= cfg.data.n_folds:
         raise JaxposeInputError(f"--fold {fold} is out of range 1..{cfg.data.n_folds} (data.n_folds)")
-    for name, size in (("heatmaps.input_size", cfg.heatmaps.input_size), ("detector.input_size", cfg.detector.input_size)):
-        if size % 32:
-            raise JaxposeInputError(f"{name} = {size}: HRNet's four branches need a multiple of 32")
+    # (DetectorConfig checks its own window.)
+    if cfg.heatmaps.input_size % 32:
+        raise JaxposeInputError(
+            f"heatmaps.input_size = {cfg.heatmaps.input_size}: HRNet's four branches need a multiple of 32"
+        )
 
 
 # --- stages -------------------------------------------------------------------------------

@@ -19,7 +19,7 @@ from experiments import ablate_pose
 from experiments.bench_refine import make_fold
 from jaxpose.config import config_to_dict, load_config
 from jaxpose.data import fold_indices, open_split
-from jaxpose.data.crops import square_crop_affine
+from jaxpose.data.crops import crop_affine
 from jaxpose.data.synthetic import write_dataset
 from jaxpose.data.tango import LANDMARK_NAMES, TANGO_LANDMARKS
 from jaxpose.geometry import Camera
@@ -83,7 +83,7 @@ def test_pose_loss_gradient_matches_finite_differences(fold):
     # Heatmaps of a 64 px crop around each image's landmarks, decoded as in training.
     size, stride = 64, 2
     boxes = np.concatenate([z.min(1), z.max(1)], axis=1)
-    affine = np.stack([square_crop_affine(b, size, 1.25) for b in boxes])
+    affine = np.stack([crop_affine(b, size, 1.25) for b in boxes])
     window = z @ affine[:, :, :2].transpose(0, 2, 1) + affine[:, None, :, 2]
     heat = gaussian_heatmaps(jnp.asarray((window + 0.5) / stride - 0.5), size // stride, size // stride, 1.5)
     decoder = make_decoder("soft_argmax_window", radius=4)

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxpose.data.crops import apply_affine, square_crop_affine
+from jaxpose.data.crops import apply_affine, crop_affine
 from jaxpose.heatmaps import (
     argmax_quarter,
     coordinate_l1,
@@ -79,7 +79,7 @@ def test_soft_argmax_gradient_is_finite_with_negative_pixels():
 def test_decode_to_image_maps_back_through_the_crop(name):
     # Landmarks in a 480x300 image, a rotated crop of 64 px and 1/4-resolution heatmaps.
     uv = jnp.asarray(np.random.default_rng(2).uniform([200, 120], [260, 170], (1, 6, 2)))
-    A = jnp.asarray(square_crop_affine(np.array([190.0, 110.0, 270.0, 180.0]), SIDE, 1.25, rotation_deg=25.0))[None]
+    A = jnp.asarray(crop_affine(np.array([190.0, 110.0, 270.0, 180.0]), SIDE, 1.25, rotation_deg=25.0))[None]
     hm = gaussian_heatmaps(input_to_heatmap(apply_affine(A, uv), 4.0), 16, 16, 1.0)
     got, conf = decode_to_image(make_decoder(name, radius=3), hm, A, SIDE)
     # One heatmap pixel is 4 window pixels = 4 * 80 * 1.25 / 64 = 6.25 image pixels.

@@ -3,9 +3,12 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
+from jaxpose.errors import JaxposeInputError
 from jaxpose.heatmaps import gaussian_heatmaps, input_to_heatmap
-from jaxpose.models import DETECTOR_OUTPUTS, decode_boxes, detector_loss, hrnet_small
+from jaxpose.models import DETECTOR_OUTPUTS, decode_boxes, detector_loss, detector_maps, hrnet_small
+from jaxpose.train.config import DetectorConfig
 
 SIZE = 64
 BOXES = jnp.array([[10.3, 20.7, 40.1, 35.2], [5.0, 6.0, 60.0, 58.0]])
@@ -34,3 +37,31 @@ def test_ideal_output_decodes_to_the_box_with_zero_loss():
     assert float(detector_loss(out, BOXES, SIZE, 2.0, 1.0, jnp.ones(2))) < 1e-10
     assert float(detector_loss(out, BOXES + 3.0, SIZE, 2.0, 1.0, jnp.ones(2))) > 1e-3
     assert float(detector_loss(out, BOXES.at[1].add(3.0), SIZE, 2.0, 1.0, jnp.array([1.0, 0.0]))) < 1e-10
+
+
+def test_softmax_centre_loss_is_lowest_at_the_true_centre_and_decodes_there():
+    # Logits whose spatial softmax x 2 pi sigma^2 is the Gaussian target: log of the target.
+    ideal = _ideal_output(BOXES)
+    logits = ideal.at[..., :1].set(jnp.log(jnp.maximum(ideal[..., :1], 1e-12)))
+    best = detector_loss(logits, BOXES, SIZE, 2.0, 1.0, jnp.ones(2), loss="softmax_kl")
+    moved = detector_loss(logits, BOXES + 6.0, SIZE, 2.0, 1.0, jnp.ones(2), loss="softmax_kl")
+    assert float(best) < 1e-3 < float(moved)
+    boxes, conf = decode_boxes(detector_maps(logits, "softmax_kl", 2.0), SIZE, radius=6)
+    np.testing.assert_allclose(boxes, BOXES, atol=0.1)
+    assert np.all(np.asarray(conf) > 0.8)
+    # The MSE-trained maps are the raw output.
+    np.testing.assert_array_equal(detector_maps(ideal, "mse", 2.0), ideal)
+
+
+def test_rectangular_window_output_shape():
+    model = hrnet_small(n_out=DETECTOR_OUTPUTS, width=8)
+    x = jnp.zeros((1, 64, 96, 1), jnp.float32)
+    y = jax.eval_shape(lambda: model.init_with_output(jax.random.key(0), x)[0])
+    assert y.shape == (1, 16, 24, 3)
+
+
+@pytest.mark.parametrize("field, value", [("input_size", 100), ("input_height", 48), ("input_height", 0)])
+def test_detector_window_must_be_a_multiple_of_32(field, value):
+    with pytest.raises(JaxposeInputError, match=f"detector.{field} must be a positive multiple of 32"):
+        DetectorConfig(**{field: value})
+    assert DetectorConfig(input_size=256, input_height=160).window == (256, 160)

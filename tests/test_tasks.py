@@ -23,9 +23,17 @@ from jaxpose.heatmaps import (
 )
 from jaxpose.landmarks import landmark_boxes
 from jaxpose.models import init_variables
-from jaxpose.train.config import HeatmapConfig, ModelConfig, TrainConfig
+from jaxpose.train.config import DetectorConfig, HeatmapConfig, ModelConfig, TrainConfig
 from jaxpose.train.ensemble import stack_variables
-from jaxpose.train.tasks import config_decoder, ground_truth, landmark_task, predict_all, predict_landmarks, to_input
+from jaxpose.train.tasks import (
+    config_decoder,
+    detector_task,
+    ground_truth,
+    landmark_task,
+    predict_all,
+    predict_landmarks,
+    to_input,
+)
 
 TINY = ModelConfig(width=8, stage1_planes=8, stage1_blocks=1, stage_modules=(1,), stage_blocks=(1,), head="quarter")
 
@@ -132,3 +140,21 @@ def test_recrop_predicts_again_around_the_box_of_the_previous_landmarks(tiny):
     np.testing.assert_allclose(uv, expected[0], atol=1e-6)
     np.testing.assert_allclose(conf, expected[1], atol=1e-6)
     assert valid.all() and np.all(np.isfinite(uv))
+
+
+def test_rectangular_detector_window_letterboxes_the_image_at_its_aspect(tiny):
+    cfg, ds, truth = tiny
+    cfg = dataclasses.replace(
+        cfg, detector=DetectorConfig(model=TINY, input_size=96, input_height=64, loss="softmax_kl")
+    )
+    task = detector_task(ds, cfg, truth)
+    assert task.window == (96, 64)
+    sample = task.sample(0, None)
+    assert sample["image"].shape == (64, 96)
+    # The 192 x 120 image fills the window's width: no stretch, the labels follow the warp.
+    A = sample["affine"]
+    np.testing.assert_allclose(A[0, 0], A[1, 1])
+    np.testing.assert_allclose(A[0, 0], 96 / ds.camera.width)
+    variables = init_variables(task.model, (1, 64, 96, 1), seed=0, scheme="he")
+    boxes, conf, valid = predict_all(task, cfg, variables, np.arange(4), 4, 1)
+    assert boxes.shape == (4, 4) and valid.all() and np.all(np.isfinite(boxes)) and np.all(np.isfinite(conf))

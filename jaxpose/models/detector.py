@@ -1,7 +1,8 @@
 """Single-object localiser: SPEED shows exactly one satellite per image, so instead of a
 region-proposal detector an HRNet predicts, on the downscaled full image, a centre heatmap
 (channel 0, decoded by windowed soft-argmax) and the box's log width and height relative to
-the input window (channels 1-2, read at the centre).
+the input window's width (channels 1-2, read at the centre). The centre map is trained with
+the per-pixel MSE or as a spatial-softmax distribution (``loss``, as the landmark heatmaps).
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from jaxpose.heatmaps import gaussian_heatmaps, heatmap_mse, heatmap_to_input, input_to_heatmap, soft_argmax
+from jaxpose.heatmaps import gaussian_heatmaps, heatmap_loss, heatmap_to_input, input_to_heatmap, output_maps, soft_argmax
 
 N_OUTPUTS = 3  # centre heatmap, log w, log h
 
@@ -38,23 +39,34 @@ def detector_loss(
     sigma: float,
     size_weight: float,
     weight: Float[Array, "b"],
+    loss: str = "mse",
 ) -> Float[Array, ""]:
-    """Centre-heatmap MSE + ``size_weight`` x L1 of the log size read at the true centre.
+    """Centre-heatmap loss (``loss``: "mse" or "softmax_kl") + ``size_weight`` x L1 of the
+    log size read at the true centre.
 
-    ``boxes`` are in input-window pixels; ``weight`` 0 drops an image (an unreadable one)."""
+    ``boxes`` are in input-window pixels, ``input_size`` is the window's width; ``weight`` 0
+    drops an image (an unreadable one)."""
     stride = input_size / out.shape[2]
     centre, size = box_centre_size(boxes)
     centre_hm = input_to_heatmap(centre, stride)
     target = gaussian_heatmaps(centre_hm[:, None], out.shape[1], out.shape[2], sigma)
     log_size = jnp.log(jnp.maximum(size, 1.0) / input_size)
     size_err = jnp.abs(_sample(out[..., 1:], centre_hm) - log_size).mean(axis=-1)
-    return heatmap_mse(out[..., :1], target, weight[:, None]) + size_weight * jnp.mean(weight * size_err)
+    centre_loss = heatmap_loss(loss, out[..., :1], target.astype(out.dtype), weight[:, None])
+    return centre_loss + size_weight * jnp.mean(weight * size_err)
+
+
+def detector_maps(out: Float[Array, "b h w 3"], loss: str, sigma: float) -> Float[Array, "b h w 3"]:
+    """The centre heatmap as a net trained with ``loss`` predicts it, beside the raw log sizes
+    (what fold ensembles average, and what ``decode_boxes`` reads)."""
+    return jnp.concatenate([output_maps(out[..., :1], loss, sigma), out[..., 1:]], axis=-1)
 
 
 def decode_boxes(
     out: Float[Array, "b h w 3"], input_size: int, radius: int
 ) -> tuple[Float[Array, "b 4"], Float[Array, "b"]]:
-    """Boxes in input-window pixels and their confidence (the centre heatmap's peak)."""
+    """Boxes in input-window pixels and their confidence (the centre heatmap's peak), from
+    ``detector_maps``; ``input_size`` is the window's width."""
     stride = input_size / out.shape[2]
     centre_hm = soft_argmax(out[..., :1], radius=radius)[:, 0]
     size = jnp.exp(_sample(out[..., 1:], centre_hm)) * input_size

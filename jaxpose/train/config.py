@@ -100,12 +100,29 @@ class TrainConfig:
 class DetectorConfig:
     model: ModelConfig = ModelConfig(width=18, head="quarter")
     train: TrainConfig = TrainConfig(epochs=60, batch_size=16)
-    input_size: int = 512  # the full image, letterboxed into this square
+    input_size: int = 512  # the window's width: the full image, letterboxed into it
+    # The window's height (a multiple of 32 for HRNet); None: a square window. A window of
+    # the image's aspect (256 x 160 for SPEED's 1.6) wastes none of its pixels on padding.
+    input_height: int | None = None
+    # Loss of the centre heatmap: "mse" (per-pixel, eq. (2)) or "softmax_kl" (the map as a
+    # distribution over its pixels: one centre per image, of loss order one).
+    loss: Literal["mse", "softmax_kl"] = "mse"
     sigma: float = 2.0  # centre heatmap, heatmap pixels
     # The centre term is a per-pixel mean (~1e-2 for an empty map); a larger size weight lets
     # the size loss drown it and the centre is not learned.
     size_weight: float = 0.02
     radius: int = 6  # centre soft-argmax window, heatmap pixels (3 sigma)
+
+    def __post_init__(self):
+        for key in ("input_size", "input_height"):
+            value = getattr(self, key)
+            if value is not None and not (value >= 32 and value % 32 == 0):
+                raise JaxposeInputError(f"detector.{key} must be a positive multiple of 32 (HRNet's strides), got {value!r}")
+
+    @property
+    def window(self) -> tuple[int, int]:
+        """(width, height) of the detector's input."""
+        return (self.input_size, self.input_size if self.input_height is None else self.input_height)
 
 
 # Changing these between a run and its resume does not change the trained weights.

@@ -67,7 +67,7 @@ def _train_step(loss_of: Callable, augment: AugmentConfig, mesh) -> Callable:
 
 
 def initial_state(task: Task, cfg: TrainConfig, steps_per_epoch: int) -> TrainState:
-    variables = init_variables(task.model, (1, task.input_size, task.input_size, 1), cfg.seed, task.init)
+    variables = init_variables(task.model, (1, task.window[1], task.window[0], 1), cfg.seed, task.init)
     return TrainState.create(task.model.apply, variables, make_optimizer(cfg, steps_per_epoch))
 
 

@@ -33,7 +33,7 @@ from jaxpose.heatmaps import (
 )
 from jaxpose.landmarks import landmark_boxes, project_landmarks
 from jaxpose.metrics.boxes import box_iou
-from jaxpose.models import DETECTOR_OUTPUTS, build_hrnet, decode_boxes, detector_loss
+from jaxpose.models import DETECTOR_OUTPUTS, build_hrnet, decode_boxes, detector_loss, detector_maps
 from jaxpose.config import Config
 from jaxpose.train.config import AugmentConfig, HeatmapConfig
 from jaxpose.train.ensemble import ensemble_heatmaps
@@ -59,29 +59,37 @@ def ground_truth(ds: PoseDataset, points: np.ndarray, margin: float) -> Truth:
 class Task:
     name: str
     model: nn.Module
-    input_size: int
+    input_size: int  # the window's width
     sample: SampleFn
     loss: Callable[[Array, dict], Array]
     augment: AugmentConfig
     truth: Truth
     init: str = "official"  # kernel initialisation scheme (ModelConfig.init)
+    input_height: int | None = None  # None: a square window
+
+    @property
+    def window(self) -> tuple[int, int]:
+        """(width, height) of the input window."""
+        return (self.input_size, self.input_size if self.input_height is None else self.input_height)
 
 
-def window_camera(size: int) -> Camera:
-    """The crop as an image of its own (for boxes clipped to the window)."""
-    return Camera(np.eye(3), np.zeros(5), size, size)
+def window_camera(window: tuple[int, int]) -> Camera:
+    """The crop, (width, height), as an image of its own (for boxes clipped to the window)."""
+    return Camera(np.eye(3), np.zeros(5), window[0], window[1])
 
 
-def to_input(images: UInt8[Array, "b s s"]) -> Float[Array, "b s s 1"]:
+def to_input(images: UInt8[Array, "b h w"]) -> Float[Array, "b h w 1"]:
     return images.astype(jnp.float32)[..., None] / 255.0
 
 
-def _crop_sample(ds: PoseDataset, truth: Truth, i: int, box, size: int, margin: float, jitter: CropJitter) -> dict:
-    A = jittered_affine(np.asarray(box, np.float64), size, margin, jitter)
+def _crop_sample(
+    ds: PoseDataset, truth: Truth, i: int, box, window: tuple[int, int], margin: float, jitter: CropJitter
+) -> dict:
+    A = jittered_affine(np.asarray(box, np.float64), window, margin, jitter)
     uv = apply_affine(A, truth.uv[i])
-    weight = truth.visible[i] & in_frame(uv, size, size)
+    weight = truth.visible[i] & in_frame(uv, *window)
     return {
-        "image": warp_crop(ds.load_image(i), A, size),
+        "image": warp_crop(ds.load_image(i), A, window),
         "uv": uv.astype(np.float32),
         "weight": weight.astype(np.float32),
         "affine": A,
@@ -116,14 +124,15 @@ class LandmarkLoss:
 class DetectorLoss:
     """Centre heatmap + log size, against the relaxed boxes of the landmarks in the window."""
 
-    input_size: int
+    window: tuple[int, int]
     sigma: float
     size_weight: float
     margin: float
+    loss: str = "mse"
 
     def __call__(self, out: Float[Array, "b h w 3"], batch: dict) -> Float[Array, ""]:
-        boxes = landmark_boxes(batch["uv"], window_camera(self.input_size), self.margin)
-        return detector_loss(out, boxes, self.input_size, self.sigma, self.size_weight, batch["valid"])
+        boxes = landmark_boxes(batch["uv"], window_camera(self.window), self.margin)
+        return detector_loss(out, boxes, self.window[0], self.sigma, self.size_weight, batch["valid"], self.loss)
 
 
 def config_decoder(hm: HeatmapConfig):
@@ -139,7 +148,7 @@ def landmark_task(
 
     def sample(i: int, rng: np.random.Generator | None) -> dict:
         jitter = CropJitter() if rng is None else sample_jitter(rng, cfg.train.augment)
-        return _crop_sample(ds, truth, i, boxes[i], size, hm.margin, jitter)
+        return _crop_sample(ds, truth, i, boxes[i], (size, size), hm.margin, jitter)
 
     return landmark_training(cfg, len(points), sample, truth)
 
@@ -161,12 +170,11 @@ def landmark_training(cfg: Config, n_landmarks: int, sample: SampleFn | None = N
 def detector_task(ds: PoseDataset, cfg: Config, truth: Truth) -> Task:
     """The whole image letterboxed into the window; boxes from the landmarks in the window."""
     det = cfg.detector
-    size = det.input_size
     full = np.array([-0.5, -0.5, ds.camera.width - 0.5, ds.camera.height - 0.5])
 
     def sample(i: int, rng: np.random.Generator | None) -> dict:
         jitter = CropJitter() if rng is None else sample_jitter(rng, det.train.augment)
-        return _crop_sample(ds, truth, i, full, size, 1.0, jitter)
+        return _crop_sample(ds, truth, i, full, det.window, 1.0, jitter)
 
     return detector_training(cfg, sample, truth)
 
@@ -174,23 +182,32 @@ def detector_task(ds: PoseDataset, cfg: Config, truth: Truth) -> Task:
 def detector_training(cfg: Config, sample: SampleFn | None = None, truth: Truth | None = None) -> Task:
     """The detector's model, loss and augmentation (see ``landmark_training``)."""
     det = cfg.detector
-    loss = DetectorLoss(det.input_size, det.sigma, det.size_weight, cfg.landmarks.margin)
+    loss = DetectorLoss(det.window, det.sigma, det.size_weight, cfg.landmarks.margin, det.loss)
     model = build_hrnet(det.model, DETECTOR_OUTPUTS)
-    return Task("detector", model, det.input_size, sample, loss, det.train.augment, truth, det.model.init)
+    return Task(
+        "detector", model, det.input_size, sample, loss, det.train.augment, truth, det.model.init, det.input_height
+    )
 
 
 def predictor(task: Task, cfg: Config, ensemble: bool = False):
     """jit(variables, images, affines) -> the task's prediction in full-image pixels. With
     ``ensemble``, ``variables`` are stacked fold models whose outputs are averaged (§4.2)."""
-    return _predictor(task.name, task.model, task.input_size, cfg.heatmaps, cfg.detector.radius, ensemble)
+    det = cfg.detector
+    return _predictor(task.name, task.model, task.input_size, cfg.heatmaps, det.radius, det.loss, det.sigma, ensemble)
 
 
 @functools.lru_cache(maxsize=8)
-def _predictor(name: str, model: nn.Module, input_size: int, hm: HeatmapConfig, radius: int, ensemble: bool):
+def _predictor(
+    name: str, model: nn.Module, input_size: int, hm: HeatmapConfig, radius: int, det_loss: str, det_sigma: float,
+    ensemble: bool,
+):
     """Cached on what the prediction depends on: crops from other boxes reuse the compilation."""
 
-    # The landmark net's raw output becomes heatmaps per model, before any ensemble average.
-    to_maps = (lambda out: output_maps(out, hm.loss, hm.sigma)) if name == "landmarks" else (lambda out: out)
+    # Raw outputs become heatmaps per model, before any ensemble average.
+    if name == "landmarks":
+        to_maps = lambda out: output_maps(out, hm.loss, hm.sigma)  # noqa: E731
+    else:
+        to_maps = lambda out: detector_maps(out, det_loss, det_sigma)  # noqa: E731
 
     def forward(variables, images):
         if ensemble:
