@@ -44,6 +44,8 @@ heatmaps:
   dark_blur_sigma: 2.0
   coord_weight: 0.0
   recrop: 0
+  candidates: 1
+  candidate_min_ratio: 0.1
 detector:
   model:
     width: 18

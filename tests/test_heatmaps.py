@@ -17,6 +17,7 @@ from jaxpose.heatmaps import (
     input_to_heatmap,
     make_decoder,
     output_maps,
+    peak_candidates,
     soft_argmax,
     softmax_kl,
     softmax_maps,
@@ -185,3 +186,26 @@ def test_softmax_maps_peak_near_one_and_decode_like_the_targets(peaks, sigma):
     assert float(heatmap_loss("mse", out, maps[sigma], v)) == float(heatmap_mse(out, maps[sigma], v))
     with pytest.raises(ValueError, match="mse"):
         heatmap_loss("l2", out, maps[sigma], v)
+
+
+def _two_peaks(second: float):
+    centres = jnp.array([[[12.3, 20.6], [40.2, 30.7]]])  # one map, two blobs
+    blobs = gaussian_heatmaps(centres, 48, 64, 1.5)
+    return blobs[..., :1] + second * blobs[..., 1:], centres[0]
+
+
+@pytest.mark.parametrize("decoder", ["soft_argmax_window", "dark"])
+def test_peak_candidates_give_the_decoders_point_then_the_lesser_peaks(decoder):
+    maps, centres = _two_peaks(0.3)
+    decode = make_decoder(decoder, radius=3)
+    uv, conf = peak_candidates(maps, decode, n=3, radius=3, min_ratio=0.1)
+    assert uv.shape == (1, 1, 3, 2) and conf.shape == (1, 1, 3)
+    np.testing.assert_array_equal(uv[0, 0, 0], decode(maps)[0, 0])
+    np.testing.assert_allclose(uv[0, 0, 1], centres[1], atol=0.05)  # the 2-sigma window truncates the tails
+    # Confidences are the peaks' pixel values (the blobs' sub-pixel centres lower them a little).
+    assert conf[0, 0, 0] == maps.max() and 0.25 < conf[0, 0, 1] < 0.3
+    # No third peak: NaN, confidence 0.
+    assert np.all(np.isnan(uv[0, 0, 2])) and conf[0, 0, 2] == 0.0
+    # A peak under min_ratio of the top is no candidate.
+    uv, conf = peak_candidates(_two_peaks(0.05)[0], decode, n=2, radius=3, min_ratio=0.1)
+    assert np.all(np.isnan(uv[0, 0, 1])) and conf[0, 0, 1] == 0.0

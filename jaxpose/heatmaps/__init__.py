@@ -6,8 +6,10 @@ from jaxpose.heatmaps.decoders import (
     dark,
     decode_to_image,
     make_decoder,
+    peak_candidates,
     peak_confidence,
     soft_argmax,
+    window_to_image,
 )
 from jaxpose.heatmaps.loss import (
     HEATMAP_LOSSES,
@@ -34,8 +36,10 @@ __all__ = [
     "input_to_heatmap",
     "make_decoder",
     "output_maps",
+    "peak_candidates",
     "peak_confidence",
     "soft_argmax",
     "softmax_kl",
     "softmax_maps",
+    "window_to_image",
 ]

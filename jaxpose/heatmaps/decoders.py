@@ -52,21 +52,58 @@ def soft_argmax(
 ) -> Float[Array, "b k 2"]:
     """E[(x, y)] under relu(h)^beta (beta >= 1), over the map or the (2r+1)^2 window at the argmax."""
     h = _channels_first(heatmaps)
-    H, W = h.shape[-2:]
-    xs = jnp.arange(W, dtype=h.dtype)
-    ys = jnp.arange(H, dtype=h.dtype)
     # Powers, not softmax(beta * log h): log 0 = -inf would give NaN gradients.
     w = jnp.where(h > 0, h, 0.0) ** beta
     if radius is not None:
-        # The window's position is not differentiable; the weights inside it are.
-        cx, cy = jax.lax.stop_gradient(_argmax_2d(h))
-        inside_x = jnp.abs(xs - cx[..., None]) <= radius  # b k w
-        inside_y = jnp.abs(ys - cy[..., None]) <= radius  # b k h
-        w = w * (inside_y[..., :, None] & inside_x[..., None, :])
-    p = w / jnp.maximum(w.sum(axis=(-2, -1), keepdims=True), jnp.finfo(h.dtype).tiny)
+        w = _window(w, *_argmax_2d(h), radius)
+    return _expected_xy(w)
+
+
+def _window(w: Float[Array, "*b h w"], cx: Array, cy: Array, radius: int) -> Float[Array, "*b h w"]:
+    """``w`` inside the (2r+1)^2 window at integer (cx, cy), 0 outside. The window's position
+    is not differentiable; the weights inside it are."""
+    cx, cy = jax.lax.stop_gradient((cx, cy))
+    xs = jnp.arange(w.shape[-1])
+    ys = jnp.arange(w.shape[-2])
+    inside_x = jnp.abs(xs - cx[..., None]) <= radius  # *b w
+    inside_y = jnp.abs(ys - cy[..., None]) <= radius  # *b h
+    return w * (inside_y[..., :, None] & inside_x[..., None, :])
+
+
+def _expected_xy(w: Float[Array, "*b h w"]) -> Float[Array, "*b 2"]:
+    xs = jnp.arange(w.shape[-1], dtype=w.dtype)
+    ys = jnp.arange(w.shape[-2], dtype=w.dtype)
+    p = w / jnp.maximum(w.sum(axis=(-2, -1), keepdims=True), jnp.finfo(w.dtype).tiny)
     x = jnp.sum(p.sum(axis=-2) * xs, axis=-1)
     y = jnp.sum(p.sum(axis=-1) * ys, axis=-1)
     return jnp.stack([x, y], axis=-1)
+
+
+def peak_candidates(
+    heatmaps: Float[Array, "b h w k"], decoder: "Decoder", n: int, radius: int, min_ratio: float, beta: float = 1.0
+) -> tuple[Float[Array, "b k n 2"], Float[Array, "b k n"]]:
+    """Up to ``n`` positions per map: the decoder's point first, then the next-highest local
+    maxima (each the highest point of its (2r+1)^2 window), at least ``min_ratio`` of the top
+    peak, refined by the windowed soft-argmax; NaN (value 0) where a map has fewer.
+
+    A landmark mistaken for a symmetric one often still shows its true position as a lesser
+    peak, which RANSAC can pick up when one candidate per landmark enters each hypothesis."""
+    h = _channels_first(heatmaps)
+    H, W = h.shape[-2:]
+    window = (1,) * (h.ndim - 2) + (2 * radius + 1, 2 * radius + 1)
+    local_max = jax.lax.reduce_window(h, -jnp.inf, jax.lax.max, window, (1,) * h.ndim, "SAME")
+    top = h.max(axis=(-2, -1))
+    is_peak = (h >= local_max) & (h > 0)
+    values, flat = jax.lax.top_k(jnp.where(is_peak, h, -jnp.inf).reshape(h.shape[:-2] + (H * W,)), n)
+    # The top peak is the decoder's point; the others start at index 1.
+    cx, cy = flat[..., 1:] % W, flat[..., 1:] // W
+    w = jnp.where(h > 0, h, 0.0) ** beta
+    others = _expected_xy(_window(w[..., None, :, :], cx, cy, radius))  # b k n-1 2
+    keep = values[..., 1:] >= min_ratio * top[..., None]
+    others = jnp.where(keep[..., None], others, jnp.nan)
+    uv = jnp.concatenate([decoder(heatmaps)[..., None, :], others], axis=-2)
+    conf = jnp.concatenate([top[..., None], jnp.where(keep, values[..., 1:], 0.0)], axis=-1)
+    return uv.astype(h.dtype), conf
 
 
 def argmax_quarter(heatmaps: Float[Array, "b h w k"]) -> Float[Array, "b k 2"]:
@@ -148,6 +185,10 @@ def decode_to_image(
     input_size: int,
 ) -> tuple[Float[Array, "b k 2"], Float[Array, "b k"]]:
     """Full-image pixel coordinates and confidences; ``affine`` maps image -> input window."""
-    stride = input_size / heatmaps.shape[2]
-    uv_window = heatmap_to_input(decoder(heatmaps), stride)
-    return apply_affine(invert_affine(affine), uv_window), peak_confidence(heatmaps)
+    return window_to_image(decoder(heatmaps), affine, input_size / heatmaps.shape[2]), peak_confidence(heatmaps)
+
+
+def window_to_image(uv: Float[Array, "b *k 2"], affine: Float[Array, "b 2 3"], stride: float) -> Float[Array, "b *k 2"]:
+    """Heatmap-pixel points of each image to full-image pixels."""
+    flat = heatmap_to_input(uv, stride).reshape(uv.shape[0], -1, 2)
+    return apply_affine(invert_affine(affine), flat).reshape(uv.shape)

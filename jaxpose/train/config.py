@@ -56,11 +56,20 @@ class HeatmapConfig:
     # (the box rule of the ground truth), so detector errors in centre and size are corrected
     # by the landmark net itself. 0 is the paper (one pass on the detector's boxes).
     recrop: int = 0
+    # Points per landmark handed to RANSAC: the decoder's, then the next local maxima of at
+    # least candidate_min_ratio of the top peak (jaxpose.heatmaps.peak_candidates). 1 is the
+    # paper (one point per landmark).
+    candidates: int = 1
+    candidate_min_ratio: float = 0.1
 
     def __post_init__(self):
         for key in ("coord_weight", "recrop"):
             if not getattr(self, key) >= 0:
                 raise JaxposeInputError(f"heatmaps.{key} must be >= 0, got {getattr(self, key)!r}")
+        if not self.candidates >= 1:
+            raise JaxposeInputError(f"heatmaps.candidates must be >= 1, got {self.candidates!r}")
+        if not 0 < self.candidate_min_ratio <= 1:
+            raise JaxposeInputError(f"heatmaps.candidate_min_ratio must be in (0, 1], got {self.candidate_min_ratio!r}")
 
 
 @dataclasses.dataclass(frozen=True)

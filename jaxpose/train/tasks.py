@@ -30,6 +30,8 @@ from jaxpose.heatmaps import (
     input_to_heatmap,
     make_decoder,
     output_maps,
+    peak_candidates,
+    window_to_image,
 )
 from jaxpose.landmarks import landmark_boxes, project_landmarks
 from jaxpose.metrics.boxes import box_iou
@@ -189,17 +191,21 @@ def detector_training(cfg: Config, sample: SampleFn | None = None, truth: Truth 
     )
 
 
-def predictor(task: Task, cfg: Config, ensemble: bool = False):
+def predictor(task: Task, cfg: Config, ensemble: bool = False, candidates: bool = False):
     """jit(variables, images, affines) -> the task's prediction in full-image pixels. With
-    ``ensemble``, ``variables`` are stacked fold models whose outputs are averaged (§4.2)."""
+    ``ensemble``, ``variables`` are stacked fold models whose outputs are averaged (§4.2).
+    With ``candidates``, the landmark net gives ``heatmaps.candidates`` points per landmark
+    ((b, k, c, 2) and (b, k, c) confidences; see ``peak_candidates``)."""
     det = cfg.detector
-    return _predictor(task.name, task.model, task.input_size, cfg.heatmaps, det.radius, det.loss, det.sigma, ensemble)
+    return _predictor(
+        task.name, task.model, task.input_size, cfg.heatmaps, det.radius, det.loss, det.sigma, ensemble, candidates
+    )
 
 
 @functools.lru_cache(maxsize=8)
 def _predictor(
     name: str, model: nn.Module, input_size: int, hm: HeatmapConfig, radius: int, det_loss: str, det_sigma: float,
-    ensemble: bool,
+    ensemble: bool, candidates: bool,
 ):
     """Cached on what the prediction depends on: crops from other boxes reuse the compilation."""
 
@@ -218,7 +224,11 @@ def _predictor(
         decoder = config_decoder(hm)
 
         def predict(variables, images, affines):
-            return decode_to_image(decoder, forward(variables, images), affines, input_size)
+            maps = forward(variables, images)
+            if not candidates:
+                return decode_to_image(decoder, maps, affines, input_size)
+            uv, conf = peak_candidates(maps, decoder, hm.candidates, hm.radius, hm.candidate_min_ratio, hm.beta)
+            return window_to_image(uv, affines, input_size / maps.shape[2]), conf
 
     else:
 
@@ -233,11 +243,12 @@ def _predictor(
 
 
 def predict_all(
-    task: Task, cfg: Config, variables: dict, indices: np.ndarray, batch_size: int, workers: int, ensemble: bool = False
+    task: Task, cfg: Config, variables: dict, indices: np.ndarray, batch_size: int, workers: int,
+    ensemble: bool = False, candidates: bool = False,
 ):
     """(predictions, confidences, valid) for ``indices``, un-augmented, in full-image pixels;
     ``valid`` is False for images that could not be read (their rows are meaningless)."""
-    predict = predictor(task, cfg, ensemble)
+    predict = predictor(task, cfg, ensemble, candidates)
     preds, confs, valid = [], [], []
     for _, arrays in evaluation_batches(task.sample, indices, batch_size, workers):
         p, c = predict(variables, arrays["image"], arrays["affine"])
@@ -256,16 +267,23 @@ def predict_landmarks(
     indices: np.ndarray,
     boxes: np.ndarray,
     ensemble: bool = False,
+    candidates: bool = False,
 ):
     """(uv, confidence, valid) of ``indices`` from crops around ``boxes`` (rows of the whole
-    dataset), then ``cfg.heatmaps.recrop`` passes on the boxes of the previous landmarks."""
+    dataset), then ``cfg.heatmaps.recrop`` passes on the boxes of the previous landmarks.
+    With ``candidates``, the last pass gives ``heatmaps.candidates`` points per landmark
+    (uv (n, k, c, 2), confidence (n, k, c); candidate 0 is the decoder's point)."""
     boxes = np.array(boxes, dtype=np.float64, copy=True)
-    for p in range(1 + cfg.heatmaps.recrop):
+    passes = 1 + cfg.heatmaps.recrop
+    for p in range(passes):
         if p:
             found = np.asarray(landmark_boxes(jnp.asarray(uv), ds.camera, cfg.landmarks.margin))
             boxes[indices] = np.where(valid[:, None], found, boxes[indices])
         task = landmark_task(ds, points, cfg, truth, boxes=boxes)
-        uv, conf, valid = predict_all(task, cfg, variables, indices, cfg.train.batch_size, cfg.train.workers, ensemble)
+        last = candidates and p == passes - 1
+        uv, conf, valid = predict_all(
+            task, cfg, variables, indices, cfg.train.batch_size, cfg.train.workers, ensemble, candidates=last
+        )
     return uv, conf, valid
 
 
