@@ -1,5 +1,6 @@
 # CPU default on the synthetic set (480x300, scale 0.25 when generated): one fold of the
-# detector and the landmark net on 2 cores (target 15 minutes; see README for what it reaches).
+# detector and the landmark net on 2 cores (target 15 minutes; what it reaches: README, "Results as
+# they stand"). Measurements quoted below are recorded in docs/results.md, in the section named.
 data:
   root: data/synthetic
   scale: 1.0
@@ -14,6 +15,7 @@ model:
   width: 16
   # Half the official stem: train step 64 vs 52 images/s (bench_train --train-step, 2 cores,
   # 1/4-resolution head); 27 epochs, fold 1, ground-truth boxes: 3.67 px median vs 3.97 with 64.
+  # (docs/results.md: "Train-step throughput", "27-epoch landmark probes")
   stem_channels: 32
   stage1_planes: 32
   stage1_blocks: 1
@@ -22,13 +24,16 @@ model:
   # All branches feed the heatmaps (HRNetV2), not the 16-channel top one alone. 10-epoch
   # probes (fold 1, ground-truth boxes, median): 11.6 px vs 13.2 px. Cost: forward+backward
   # 46 vs 50 images/s alone; with the KL loss the landmark net trains 28% slower than before.
+  # (docs/results.md: "10-epoch probes of the loss, head and augmentation")
   head: concat
   # Heatmaps at 1/2 of the input (64x64) from one stride-2 transposed conv, for 23% of the
   # train step (50 vs 64 images/s). 27 epochs, stem 32, margin 1.15: 2.22 px median with
   # sigma 1.5 (seed 1: 2.26), 2.60 px with sigma 2 (1/4 resolution, margin 1.25: 3.67 px;
   # 1/2 with sigma 2 at margin 1.25: 3.33 px, with sigma 3: 4.10 px).
+  # (docs/results.md: "27-epoch landmark probes", "Train-step throughput")
   upsample: 1
   # 20 epochs, fold 1, ground-truth boxes: 8.9 px median with He, 12.8 px with the official init.
+  # (docs/results.md: "first probes of the quick config")
   init: he
 heatmaps:
   input_size: 128
@@ -36,24 +41,28 @@ heatmaps:
   # varies it in training). 27 epochs, stem 32, 1/2 resolution, sigma 2, ground-truth boxes:
   # 3.33 / 2.60 / 2.31 px at 1.25 / 1.15 / 1.05; but on the detector's boxes (two passes)
   # 1.05 gives 5.81 px against 4.29 at 1.15: loose boxes cut landmarks off.
+  # (docs/results.md: "27-epoch landmark probes")
   margin: 1.15
   # Spatial-softmax KL instead of eq. (2)'s MSE, with a sharper target (sigma in heatmap pixels:
   # 3 input pixels at 1/2 resolution). 10-epoch probes at 1/4 resolution with the concat head
   # and no rotation: sigma 3 / 2 / 1.5 / 1: 12.2 / 10.7 / 10.2 / 11.7 px (MSE,
   # sigma 3, top-branch head, rotation p 0.3: 13.2 px; two seeds 13.2 and 13.3).
+  # (docs/results.md: "10-epoch probes of the loss, head and augmentation")
   loss: softmax_kl
   sigma: 1.5
   decoder: soft_argmax_window
   radius: 3  # 2 sigma
   # More passes on the box of the previous pass's landmarks: fold 1, this net on the detector's
   # boxes: 7.41 px median with one pass, 4.31 with two, 3.78 with three (He init, 20 epochs, the
-  # width-8 detector's boxes: 20.7 / 16.8 / 16.3 px).
+  # width-8 detector's boxes: 20.7 / 16.8 / 16.3 px). (docs/results.md: "27-epoch landmark
+  # probes"; "first probes of the quick config")
   recrop: 2
 train:
   seed: 0
   fold: 1
   # MSE, sigma 3, top-branch head, rotation p 0.3 (the previous quick config), fold 1,
   # ground-truth boxes: 7.2 px median after 30 epochs (539 s, nothing else running), 8.9 after 20.
+  # (docs/results.md: "10-epoch probes of the loss, head and augmentation", last paragraph)
   epochs: 27
   batch_size: 8  # twice the updates per epoch
   lr: 0.002
@@ -64,7 +73,7 @@ train:
   log_every: 20
   augment:
     # No in-plane rotation: poses are already random over SO(3). 10-epoch probes (KL, concat head,
-    # sigma 2): 10.7 px with p 0 vs 11.3 with p 0.3.
+    # sigma 2): 10.7 px with p 0 vs 11.3 with p 0.3. (docs/results.md: "10-epoch probes ...")
     rotation_prob: 0.0
     brightness: 0.05  # dark images (satellite pixels mostly 0.1-0.2): a -0.2 shift clips much of it to black
 detector:
@@ -72,6 +81,7 @@ detector:
     # Fold 1, 12 epochs: mean IoU 0.54 at width 16 (369 s under load 5), 0.43 at width 8
     # (353 s), 0.44 at width 8 with input 192 (709 s). The official 64-channel stem stays: with
     # 32 channels, 10 epochs gave IoU 0.487 / 0.551 against 0.531 / 0.591.
+    # (docs/results.md: "first probes of the quick config"; "Detector probes")
     width: 16
     stage1_planes: 32
     stage1_blocks: 1
@@ -83,13 +93,14 @@ detector:
   sigma: 2.0
   # Box-size term weight. 10 epochs, fold 1, mean / median IoU: 0.384 / 0.401 at 0.1,
   # 0.531 / 0.591 at 0.02, 0.578 / 0.669 at 0.005, 0.561 / 0.610 at 0.002.
+  # (docs/results.md: "Detector probes")
   size_weight: 0.005
   radius: 6
   train:
     seed: 0
     fold: 1
     # Size weight 0.005: IoU 0.578 / 0.669 after 10 epochs, 0.631 / 0.709 after 16 (weight
-    # 0.02: 0.531 / 0.591 and 0.584 / 0.652).
+    # 0.02: 0.531 / 0.591 and 0.584 / 0.652). (docs/results.md: "Detector probes")
     epochs: 16
     batch_size: 16
     lr: 0.002
