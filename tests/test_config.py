@@ -49,6 +49,7 @@ def test_exponent_without_a_dot_is_a_float(tmp_path):
         (["detector.model.upsample=-1"], r"config.detector.model: upsample = -1: must be >= 0"),
         (["model.head=full", "model.upsample=1"], r"config.model: upsample = 1: .* 0 with head 'full'"),
         (["model.stem_channels=0"], r"config.model: stem_channels must be >= 1"),
+        (["model.head_channels=1"], r"config.model: head_channels = 1: must be >= 2"),
         (["data=3"], "expected a mapping"),
         (["novalue"], "expected section.field=value"),
     ],

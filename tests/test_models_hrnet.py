@@ -2,13 +2,14 @@
 
 import math
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxpose.models import hrnet_small, init_variables
-from jaxpose.models.hrnet import ConvBN, HRNet
+from jaxpose.models.hrnet import ConvBN, HRNet, up2_padding
 
 
 def _n_params(tree) -> int:
@@ -23,6 +24,64 @@ def test_parameter_count_matches_official(width, millions):
     assert set(shapes) == {"params", "batch_stats"}
     assert round(_n_params(shapes["params"]) / 1e6, 1) == millions
 
+
+
+def test_full_head_is_the_authors():
+    # The paper's W32 for 11 landmarks: 1x1 conv 32->32, transposed convs 3x3 32->16 and 16->11,
+    # all with bias: 28,542,827 parameters with RGB input, whose first conv has 2 x 9 x 64 more
+    # weights than jaxpose's grayscale one.
+    model = HRNet(n_out=11, width=32, head="full")
+    params = jax.eval_shape(lambda: model.init(jax.random.key(0), jnp.zeros((1, 64, 64, 1))))["params"]
+    assert _n_params(params) == 28_541_675
+    assert params["ConvBN_0"]["Conv_0"]["kernel"].shape == (3, 3, 1, 64)
+    assert _n_params(params) + 2 * 9 * 64 == 28_542_827
+    head = {k: {n: v.shape for n, v in params[k].items()} for k in params if k.startswith(("Conv_", "ConvTranspose_"))}
+    assert head == {
+        "Conv_0": {"kernel": (1, 1, 32, 32), "bias": (32,)},
+        "ConvTranspose_0": {"kernel": (3, 3, 32, 16), "bias": (16,)},
+        "ConvTranspose_1": {"kernel": (3, 3, 16, 11), "bias": (11,)},
+    }
+
+
+def _pytorch_conv_transpose(x, weight, output_padding):
+    """PyTorch's ConvTranspose2d(stride 2, padding 1) by its definition: input pixel i adds
+    weight[..., k] to output pixel 2i - 1 + k. x (h, w, cin), weight (cin, cout, k, k)."""
+    h, w, _ = x.shape
+    k = weight.shape[-1]
+    side = lambda n: (n - 1) * 2 - 2 + k + output_padding
+    out = np.zeros((side(h), side(w), weight.shape[1]))
+    for i, j, ky, kx in np.ndindex(h, w, k, k):
+        oy, ox = 2 * i - 1 + ky, 2 * j - 1 + kx
+        if 0 <= oy < out.shape[0] and 0 <= ox < out.shape[1]:
+            out[oy, ox] += x[i, j] @ weight[:, :, ky, kx]
+    return out
+
+
+@pytest.mark.parametrize("kernel", [3, 4])  # the full head's, the upsample option's
+def test_up2_is_pytorch_conv_transpose(kernel):
+    layer = nn.ConvTranspose(3, (kernel, kernel), (2, 2), padding=(up2_padding(kernel),) * 2)
+    x = jax.random.normal(jax.random.key(0), (1, 5, 6, 2))
+    v = layer.init(jax.random.key(1), x)
+    y = np.asarray(layer.apply(v, x))[0] - np.asarray(v["params"]["bias"])
+    weight = np.asarray(v["params"]["kernel"])[::-1, ::-1].transpose(2, 3, 0, 1)  # PyTorch's layout
+    expected = _pytorch_conv_transpose(np.asarray(x[0]), weight, output_padding=4 - kernel)
+    assert y.shape == expected.shape == (10, 12, 3)  # exactly twice the input side
+    np.testing.assert_allclose(y, expected, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("i", [0, 3, 7])
+def test_full_head_upsampling_keeps_a_point_at_twice_its_index(i):
+    # Input pixel i spreads over output pixels 2i - 1 .. 2i + 1 (clipped at the border), its
+    # centre tap on 2i: the alignment of the stride-2 convs (output j reads input 2j), so the
+    # two transposed convs map 1/4-resolution pixel j back to input pixel 4j.
+    layer = nn.ConvTranspose(1, (3, 3), (2, 2), padding=(up2_padding(3),) * 2, use_bias=False)
+    x = jnp.zeros((1, 8, 8, 1)).at[0, i, i, 0].set(1.0)
+    ones = layer.apply({"params": {"kernel": jnp.ones((3, 3, 1, 1))}}, x)[0, :, :, 0]
+    centre = layer.apply({"params": {"kernel": jnp.zeros((3, 3, 1, 1)).at[1, 1].set(1.0)}}, x)[0, :, :, 0]
+    assert ones.shape == (16, 16)
+    rows = np.flatnonzero(np.asarray(ones).any(axis=1))
+    assert list(rows) == [r for r in (2 * i - 1, 2 * i, 2 * i + 1) if r >= 0]
+    assert np.argwhere(np.asarray(centre)).tolist() == [[2 * i, 2 * i]]
 
 
 @pytest.mark.parametrize("stem", [16, 32])

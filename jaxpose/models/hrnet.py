@@ -3,8 +3,10 @@
 Stem of two stride-2 3x3 convs; stage 1 of bottlenecks; stages 2-4 with 2/3/4 parallel
 branches (channels width * 2**i) of basic blocks, joined by transition and fuse layers; the
 last module returns only the highest-resolution branch; a 1x1 conv (with bias) gives one
-heatmap per landmark at 1/4 of the input resolution. ``head="full"`` adds the paper's
-full-resolution head (1x1 conv + ReLU, then two stride-2 transposed convs); ``head="concat"``
+heatmap per landmark at 1/4 of the input resolution. ``head="full"`` is the authors'
+full-resolution head: 1x1 conv (to ``head_channels``, 32) + ReLU, a 3x3 stride-2 transposed
+conv (to ``head_channels // 2``, 16) + ReLU, a 3x3 stride-2 transposed conv to the maps, all
+with bias, each transposed conv PyTorch's padding 1, output_padding 1; ``head="concat"``
 is HRNetV2's representation at 1/4 resolution (every branch upsampled and concatenated, then
 1x1 conv + BN + ReLU to ``head_channels``), so a narrow top branch is not the only input.
 ``upsample=n`` ends a quarter or concat head with n stride-2 transposed convs instead of
@@ -132,6 +134,23 @@ def check_upsample(head: str, upsample: int) -> None:
         raise ValueError(f"upsample = {upsample!r}: must be >= 0, and 0 with head 'full' (which has its own two)")
 
 
+def up2_padding(kernel: int) -> tuple[int, int]:
+    """lax padding of the dilated input for PyTorch's ConvTranspose2d(kernel, stride 2,
+    padding 1, output_padding 4 - kernel), kernel 3 or 4: (k - 1 - p, k - 1 - p + output_padding).
+    The output side is exactly twice the input's; input pixel i reaches output pixels
+    2i - 1 .. 2i + kernel - 2 (with kernel 3 centred on 2i, as the stride-2 convs read input
+    pixel 2j for output j). The flax kernel is PyTorch's weight flipped in h and w."""
+    if kernel not in (3, 4):
+        raise ValueError(f"transposed-conv kernel {kernel!r}: 3 (output_padding 1) or 4 (output_padding 0)")
+    return kernel - 2, 2
+
+
+def check_head_channels(head_channels: int) -> None:
+    """ValueError unless ``head_channels`` >= 2 (the full head's middle layer has half)."""
+    if not head_channels >= 2:
+        raise ValueError(f"head_channels = {head_channels!r}: must be >= 2 (the full head halves it)")
+
+
 class HRNet(nn.Module):
     """Landmark heatmaps (b, h, w, n_out): h, w = input / 4, or the input size with the full head."""
 
@@ -143,7 +162,7 @@ class HRNet(nn.Module):
     stage_modules: Sequence[int] = (1, 4, 3)  # stages 2, 3, 4
     stage_blocks: Sequence[int] = (4, 4, 4)
     head: Literal["quarter", "full", "concat"] = "quarter"
-    head_channels: int = 32  # features of the full-resolution and concat heads
+    head_channels: int = 32  # features of the concat head; of the full head's 1x1 conv (then half)
     # Stride-2 transposed convs ending the quarter / concat head, each doubling the heatmap
     # side (1: heatmaps at 1/2 of the input); the last emits the maps. "full" has its own two.
     upsample: int = 0
@@ -154,6 +173,7 @@ class HRNet(nn.Module):
         if x.shape[1] % INPUT_MULTIPLE or x.shape[2] % INPUT_MULTIPLE:
             raise ValueError(f"HRNet input {x.shape[1]}x{x.shape[2]} must be a multiple of {INPUT_MULTIPLE}")
         check_upsample(self.head, self.upsample)
+        check_head_channels(self.head_channels)
         x = x.astype(self.dtype)
         x = ConvBN(self.stem_channels, stride=2, dtype=self.dtype)(x, train)
         x = ConvBN(self.stem_channels, stride=2, dtype=self.dtype)(x, train)
@@ -173,8 +193,8 @@ class HRNet(nn.Module):
             y = ConvBN(self.head_channels, kernel=1, dtype=self.dtype)(y, train)
         if self.head == "full":
             y = nn.relu(nn.Conv(self.head_channels, (1, 1), dtype=self.dtype)(y))
-            y = nn.relu(self._up2(self.head_channels, y))
-            y = self._up2(self.n_out, y)
+            y = nn.relu(self._up2(self.head_channels // 2, y, kernel=3))
+            y = self._up2(self.n_out, y, kernel=3)
         elif self.upsample:
             for i in range(self.upsample - 1):
                 y = nn.relu(self._up2(self.head_channels, y))
@@ -194,9 +214,8 @@ class HRNet(nn.Module):
                 out.append(ConvBN(c, stride=2, dtype=self.dtype)(xs[-1], train))
         return out
 
-    def _up2(self, features: int, x):
-        # Kernel 4, stride 2, PyTorch padding 1 == lax padding k - 1 - p = 2: exactly doubles h and w.
-        return nn.ConvTranspose(features, (4, 4), (2, 2), padding=((2, 2), (2, 2)), dtype=self.dtype)(x)
+    def _up2(self, features: int, x, kernel: int = 4):
+        return nn.ConvTranspose(features, (kernel, kernel), (2, 2), padding=(up2_padding(kernel),) * 2, dtype=self.dtype)(x)
 
 
 def hrnet_small(n_out: int, width: int = 8, **kwargs) -> HRNet:

@@ -7,7 +7,7 @@ import dataclasses
 from typing import Literal
 
 from jaxpose.errors import JaxposeInputError
-from jaxpose.models.hrnet import check_upsample
+from jaxpose.models.hrnet import check_head_channels, check_upsample
 
 
 
@@ -21,7 +21,7 @@ class ModelConfig:
     stage_blocks: tuple[int, ...] = (4, 4, 4)  # basic blocks per branch in those stages
     # full: the paper's input-resolution heatmaps; concat: HRNetV2's all-branch features, 1/4 res
     head: Literal["quarter", "full", "concat"] = "full"
-    head_channels: int = 32
+    head_channels: int = 32  # the concat head's features; the full head's 1x1 conv (then half: 32 -> 16)
     upsample: int = 0  # stride-2 transposed convs ending a quarter / concat head (1: maps at 1/2)
     # Kernel initialisation: the official N(0, 0.001), or He (faster from scratch on small data).
     init: Literal["official", "he"] = "official"
@@ -32,6 +32,7 @@ class ModelConfig:
             raise JaxposeInputError(f"stem_channels must be >= 1, got {self.stem_channels!r}")
         try:
             check_upsample(self.head, self.upsample)
+            check_head_channels(self.head_channels)
         except ValueError as e:
             raise JaxposeInputError(str(e)) from e
 
