@@ -1,3 +1,5 @@
+import ast
+import graphlib
 import json
 from pathlib import Path
 
@@ -67,3 +69,25 @@ def test_unknown_key_in_file_names_the_file(tmp_path):
 
 def test_parse_overrides_yaml_values():
     assert parse_overrides(["a.b=1", "a.c=[1, 2]", "d=hello"]) == {"a": {"b": 1, "c": [1, 2]}, "d": "hello"}
+
+
+def _jaxpose_imports(path: Path, modules: set[str]) -> set[str]:
+    """The jaxpose modules a file imports, anywhere in it (function-level imports too)."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("jaxpose"):
+            names.add(node.module)
+            names |= {f"{node.module}.{a.name}" for a in node.names}
+        elif isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+    return {n for n in names if n in modules}
+
+
+def test_package_imports_flow_one_way():
+    # No module imports one that imports it back (jaxpose.config and jaxpose.pose.config once did).
+    package = Path(__file__).parents[1] / "jaxpose"
+    files = {".".join(p.relative_to(package.parent).with_suffix("").parts).removesuffix(".__init__"): p
+             for p in package.rglob("*.py")}
+    graph = {name: _jaxpose_imports(p, set(files)) - {name} for name, p in files.items()}
+    assert "jaxpose.pose.config" in graph["jaxpose.config"]
+    graphlib.TopologicalSorter(graph).prepare()  # raises CycleError naming the cycle

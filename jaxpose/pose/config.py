@@ -77,11 +77,3 @@ class RefineConfig:
         for key in ("t_max", "max_lm_steps", "ransac_iterations"):
             if not getattr(self, key) >= 1:
                 raise JaxposeInputError(f"pose.{key} must be >= 1, got {getattr(self, key)!r}")
-
-    @classmethod
-    def from_dict(cls, values: dict, where: str = "pose") -> RefineConfig:
-        """A config from plain (YAML) values; unknown keys and wrong types are errors
-        naming the valid keys or the expected type (the shared config loader's rules)."""
-        from jaxpose.config import build_config
-
-        return build_config(cls, values, where)
