@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import cv_fold, predict_test
-from experiments.cli import run_and_report
+from experiments.cli import parse_args, run_and_report
 from jaxpose.config import AblationConfig, Config, add_config_arguments, config_to_dict, load_config
 from jaxpose.data import fold_indices, open_split, train_split
 from jaxpose.errors import JaxposeInputError
@@ -454,8 +454,7 @@ def main(argv: list[str] | None = None) -> int:
     add_config_arguments(parser)
     parser.add_argument("--parts", default=",".join(PARTS), help=f"comma-separated subset of {', '.join(PARTS)}")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    args = parse_args(parser, argv)
     jax.config.update("jax_enable_x64", True)
 
     def job() -> dict:

@@ -27,6 +27,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from experiments.cli import parse_args
 from jaxpose.data.tango import TANGO_LANDMARKS
 from jaxpose.geometry import Camera
 from jaxpose.geometry.host import project_np, quat_to_rotmat_np
@@ -397,7 +398,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n-slow", type=int, default=200, help="images for the slow per-image baselines")
     parser.add_argument("--check-n", type=int, default=200, help="images for the pyceres correctness check")
     parser.add_argument("--skip-ceres", action="store_true", help="skip pycolmap and pyceres (bench extra)")
-    args = parser.parse_args(argv)
+    args = parse_args(parser, argv)
     summary = run(args)
     print(json.dumps(summary))
     return 0 if summary["check"] is None or summary["check"]["pass_1e-6"] else 1

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.cli import parse_args
 from jaxpose.config import add_config_arguments, load_config
 from jaxpose.data.tango import TANGO_LANDMARKS
 from jaxpose.models import DETECTOR_OUTPUTS, HRNet, build_hrnet, init_variables
@@ -121,7 +122,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--batch", type=int, default=4)
     p.add_argument("--iters", type=int, default=5)
     p.add_argument("--repeats", type=int, default=5, help="timed runs per train step (--train-step)")
-    args = p.parse_args(argv)
+    args = parse_args(p, argv)
     cfg = load_config(args.config, args.overrides)
     side = cfg.heatmaps.input_size
 

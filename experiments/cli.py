@@ -1,12 +1,29 @@
-"""What every entry point shares: input errors end the run with a message, not a traceback."""
+"""What every entry point shares: the compilation cache flags, and input errors that end the
+run with a message, not a traceback."""
 
 from __future__ import annotations
 
+import argparse
 import json
+import logging
 import sys
 from typing import Callable
 
+from jaxpose import compilation
 from jaxpose.errors import JaxposeInputError
+
+
+def parse_args(parser: argparse.ArgumentParser, argv: list[str] | None = None) -> argparse.Namespace:
+    """``parser``'s arguments plus ``--compile-cache`` / ``--no-compile-cache``, parsed and the
+    cache set up (logged on stderr)."""
+    compilation.add_arguments(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    # Importing orbax already gave the root logger a WARNING-level handler (absl): let the
+    # package's own INFO records (cache, compile counts, first step) through it.
+    logging.getLogger("jaxpose").setLevel(logging.INFO)
+    compilation.configure(args)
+    return args
 
 
 def run_and_report(job: Callable[[], dict]) -> int:

@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import logging
 import sys
 import time
 from pathlib import Path
@@ -37,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import triangulate as triangulate_cli
-from experiments.cli import run_and_report
+from experiments.cli import parse_args, run_and_report
 from jaxpose.config import Config, add_config_arguments, config_to_dict, load_config
 from jaxpose.data import fold_indices, open_split, train_split
 from jaxpose.data.synthetic import write_dataset
@@ -340,8 +339,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fold", default="1", help="held-out fold, 1..data.n_folds, or 'all'")
     parser.add_argument("--out", default="runs/quick", help="run folder")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    args = parse_args(parser, argv)
     jax.config.update("jax_enable_x64", True)
 
     def job() -> dict:

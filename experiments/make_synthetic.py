@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from experiments import cli
 from experiments.cli import run_and_report
 from jaxpose.data.synthetic import write_dataset
 
@@ -41,7 +42,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "as a person would click real SPEED images; scaled with the images",
     )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    return p.parse_args(argv)
+    return cli.parse_args(p, argv)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import cv_fold
-from experiments.cli import run_and_report
+from experiments.cli import parse_args, run_and_report
 from experiments.score import score
 from jaxpose.config import Config, build_config
 from jaxpose.data import detect_layout, fold_indices, open_split, train_split
@@ -129,8 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--run", required=True, help="a cv_fold run folder (one fold, or --fold all)")
     parser.add_argument("--out", default=None, help="submission CSV (default: <run>/submission.csv)")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    args = parse_args(parser, argv)
     jax.config.update("jax_enable_x64", True)
     run_dir = Path(args.run)
     return run_and_report(lambda: run(run_dir, Path(args.out) if args.out else run_dir / "submission.csv"))

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.cli import run_and_report
+from experiments.cli import parse_args, run_and_report
 from jaxpose.config import load_config
 from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry import Camera
@@ -145,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--output", required=True, help="pose npz to write")
     parser.add_argument("--config", default=None, help="YAML file; its 'pose:' section is read")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="pose setting override")
-    args = parser.parse_args(argv)
+    args = parse_args(parser, argv)
     return run_and_report(lambda: refine_file(args.input, args.output, load_refine_config(args.config, args.set)))
 
 

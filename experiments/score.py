@@ -14,7 +14,7 @@ import sys
 
 import numpy as np
 
-from experiments.cli import run_and_report
+from experiments.cli import parse_args, run_and_report
 from jaxpose.data import read_labels
 from jaxpose.errors import JaxposeInputError
 from jaxpose.metrics import pose_report, read_submission
@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--gt", required=True, help="label JSON (train.json format: filename, q_vbs2tango, r_Vo2To_vbs_true)")
     parser.add_argument("--pred", required=True, help="submission CSV: filename,q0,q1,q2,q3,x,y,z per row, no header")
-    args = parser.parse_args(argv)
+    args = parse_args(parser, argv)
     return run_and_report(lambda: score(args.gt, args.pred))
 
 

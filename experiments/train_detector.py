@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from experiments.cli import parse_args
 from experiments.train_landmarks import finish, parser, run_config, setup
 from jaxpose.io import atomic_write_json
 from jaxpose.train.loop import train
@@ -20,7 +21,8 @@ SECTIONS = ("data", "landmarks", "detector")
 
 
 def main(argv: list[str] | None = None) -> dict:
-    args = parser("python -m experiments.train_detector", "Train the single-object detector on one fold.").parse_args(argv)
+    p = parser("python -m experiments.train_detector", "Train the single-object detector on one fold.")
+    args = parse_args(p, argv)
     cfg, ds, _, truth, train_idx, held = setup(args)
     out = Path(args.out)
     task = detector_task(ds, cfg, truth)

@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import time
 from pathlib import Path
 
 import numpy as np
 
+from experiments.cli import parse_args
 from jaxpose.config import add_config_arguments, config_to_dict, load_config
 from jaxpose.data import fold_indices, open_split, train_split
 from jaxpose.data.tango import TANGO_LANDMARKS
@@ -44,7 +44,6 @@ def parser(prog: str, description: str) -> argparse.ArgumentParser:
 
 def setup(args: argparse.Namespace):
     """(config, dataset, landmark points, ground truth, train indices, held-out indices)."""
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = load_config(args.config, args.overrides)
     root = Path(cfg.data.root)
     if not root.exists():
@@ -85,7 +84,7 @@ def read_boxes(path: str | Path, filenames: tuple[str, ...], indices: np.ndarray
 def main(argv: list[str] | None = None) -> dict:
     p = parser("python -m experiments.train_landmarks", "Train the landmark HRNet on one fold.")
     p.add_argument("--boxes", default=None, help="detector boxes JSON to also score the held-out fold on")
-    args = p.parse_args(argv)
+    args = parse_args(p, argv)
     cfg, ds, points, truth, train_idx, held = setup(args)
     out = Path(args.out)
     task = landmark_task(ds, points, cfg, truth)

@@ -18,7 +18,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from experiments.cli import run_and_report
+from experiments.cli import parse_args, run_and_report
 from jaxpose.config import add_config_arguments, load_config
 from jaxpose.data import open_split, train_split
 from jaxpose.errors import JaxposeInputError
@@ -76,7 +76,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_arguments(parser)
     parser.add_argument("--out", default="runs/landmarks/landmarks.json", help="where to write landmarks.json")
-    args = parser.parse_args(argv)
+    args = parse_args(parser, argv)
     jax.config.update("jax_enable_x64", True)
     return run_and_report(lambda: run(load_config(args.config, args.overrides), Path(args.out)))
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import json
+import logging
 import math
 import time
 from pathlib import Path
@@ -18,6 +19,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from jaxpose import compilation
 from jaxpose.data.crops import colour_jitter
 from jaxpose.errors import JaxposeInputError
 from jaxpose.models import init_variables
@@ -35,6 +37,8 @@ from jaxpose.train.sharding import (
 )
 from jaxpose.train.state import TrainState, lr_schedule, make_optimizer
 from jaxpose.train.tasks import Task, to_input
+
+logger = logging.getLogger(__name__)
 
 
 class TrainingDiverged(RuntimeError):
@@ -114,12 +118,18 @@ def train(
         key = put_replicated(jax.random.key(cfg.seed), mesh)
         log = _MetricsLog(out_dir / "metrics.jsonl", task.name)
         start = int(state.step)
+        compiles = compilation.count_compilations()
         bar = tqdm(total=total, initial=start, desc=task.name, disable=not progress, unit="step")
         for batch in loader.iterate(start, total):
-            t0 = time.perf_counter()
+            t0, compiled_before = time.perf_counter(), compiles.compiles
             new_state, loss = step_fn(state, put_batch(batch.arrays, mesh), key)
             loss = float(loss)  # waits for the step: the time is the step's alone
             step_seconds = time.perf_counter() - t0
+            if batch.step > start and compiles.compiles > compiled_before:
+                # Only the first step should compile; a later one means shapes or dtypes changed.
+                logger.warning("%s: the train step recompiled at step %d (%.1f s)", task.name, batch.step + 1, step_seconds)
+            elif batch.step == start:
+                logger.info("%s: first train step %.1f s (%s)", task.name, step_seconds, compiles.summary())
             if not math.isfinite(loss):
                 raise TrainingDiverged(
                     f"{task.name}: the loss is {loss} at step {batch.step + 1}; training stopped. "
