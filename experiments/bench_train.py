@@ -5,6 +5,16 @@
     python -m experiments.bench_train --params-only --config configs/quick.yaml   # {"params": N}
     python -m experiments.bench_train --train-step --config configs/quick.yaml [--set model.stem_channels=64]
 
+``--against-torch`` (PyTorch from the ``torch`` extra) times the same train steps in flax and
+in a PyTorch twin (``experiments.torch_hrnet``, parameter counts checked equal), float32 and
+bf16 (``model.dtype: bfloat16`` against autocast), interleaved in one run: HRNet-W32 at
+256x256 batch 8 (``w32``) and the config's ``landmark_net`` and ``detector``. Last stdout line:
+``flax_fp32_img_s``, ``torch_fp32_img_s``, ``flax_bf16_img_s``, ``torch_bf16_img_s``, their
+``ratio_*`` and ``compile_s`` (W32 float32, with the compilation cache as configured: pass
+``--no-compile-cache`` for a cold compile) for W32, the same per net under ``config``.
+
+    python -m experiments.bench_train --against-torch --config configs/quick.yaml [--cases w32,detector] [--compile-only]
+
 ``--train-step`` times the config's own jitted train steps (landmark net and detector, at
 their ``batch_size``, on random batches): the median images/s of ``--repeats`` timed runs of
 ``--iters`` steps each, after an untimed warm-up run (compiling, and the first run after).
@@ -16,21 +26,30 @@ reported too, to check the topology against it.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
+import sys
 import time
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 from experiments.cli import parse_args
-from jaxpose.config import add_config_arguments, load_config
+from jaxpose.config import Config, add_config_arguments, load_config
 from jaxpose.data.tango import TANGO_LANDMARKS
+from jaxpose.errors import JaxposeInputError
 from jaxpose.models import DETECTOR_OUTPUTS, HRNet, build_hrnet, init_variables
 from jaxpose.train.loop import initial_state, make_train_step
 from jaxpose.train.sharding import batch_mesh, put_batch
+from jaxpose.train.config import HeatmapConfig, ModelConfig
 from jaxpose.train.tasks import detector_training, landmark_training
+
+
+CASES = ("w32", "landmark_net", "detector")
 
 
 def n_params(model, input_shape) -> int:
@@ -83,35 +102,147 @@ def bench_w32(batch: int, iters: int) -> dict:
     }
 
 
-def train_step_images_per_s(task, train_cfg, iters: int, repeats: int) -> dict:
-    """Median images/s of the task's train step over ``repeats`` runs of ``iters`` steps."""
-    mesh = batch_mesh()
-    n, side = train_cfg.batch_size, task.input_size
+def random_batch(n: int, side: int) -> dict[str, np.ndarray]:
+    """A fixed random batch (uint8 crops, landmarks inside the window); the detector's boxes
+    come from the landmarks too."""
     rng = np.random.default_rng(0)
-    k = len(TANGO_LANDMARKS)  # the landmark net's maps; the detector's boxes come from them too
-    batch = put_batch(
-        {
-            "image": rng.integers(0, 256, (n, side, side), dtype=np.uint8),
-            "uv": rng.uniform(0.2 * side, 0.8 * side, (n, k, 2)).astype(np.float32),
-            "weight": np.ones((n, k), np.float32),
-            "valid": np.ones(n, np.float32),
-        },
-        mesh,
-    )
+    k = len(TANGO_LANDMARKS)
+    return {
+        "image": rng.integers(0, 256, (n, side, side), dtype=np.uint8),
+        "uv": rng.uniform(0.2 * side, 0.8 * side, (n, k, 2)).astype(np.float32),
+        "weight": np.ones((n, k), np.float32),
+        "valid": np.ones(n, np.float32),
+    }
+
+
+def flax_runner(task, train_cfg, batch: dict[str, np.ndarray]) -> tuple[Callable[[int], float], float]:
+    """(run(iters) -> seconds of that many train steps, seconds to trace and compile the step)."""
+    mesh = batch_mesh()
+    batch = put_batch(batch, mesh)
     state = initial_state(task, train_cfg, steps_per_epoch=100)
-    step = make_train_step(task, train_cfg.augment, mesh)
     key = jax.random.key(0)
-    for _ in range(iters):  # compile, then one untimed run: the first after compiling is slow
-        state, loss = step(state, batch, key)
-    jax.block_until_ready(loss)
-    runs = []
-    for _ in range(repeats):
+    t0 = time.perf_counter()
+    step = make_train_step(task, train_cfg.augment, mesh).lower(state, batch, key).compile()
+    compile_s = time.perf_counter() - t0
+    holder = [state]
+
+    def run(iters: int) -> float:
         t0 = time.perf_counter()
         for _ in range(iters):
-            state, loss = step(state, batch, key)
+            holder[0], loss = step(holder[0], batch, key)
         jax.block_until_ready(loss)
-        runs.append(n * iters / (time.perf_counter() - t0))
-    return {"images_per_s": float(np.median(runs)), "runs": [round(r, 2) for r in runs], "batch": n, "input": side}
+        return time.perf_counter() - t0
+
+    run(1)  # the first run after compiling is slow
+    return run, compile_s
+
+
+def median_images_per_s(runners: dict[str, Callable[[int], float]], n: int, iters: int, repeats: int) -> dict:
+    """Timed runs interleaved (one of each runner per repeat, so load on the machine hits all
+    alike): median images/s and the runs of each."""
+    runs: dict[str, list[float]] = {name: [] for name in runners}
+    for _ in tqdm(range(repeats), desc="timed runs", leave=False, disable=repeats < 2):
+        for name, run in runners.items():
+            runs[name].append(n * iters / run(iters))
+    return {name: {"images_per_s": float(np.median(r)), "runs": [round(x, 3) for x in r]} for name, r in runs.items()}
+
+
+def train_step_images_per_s(task, train_cfg, iters: int, repeats: int) -> dict:
+    """Median images/s of the task's train step over ``repeats`` runs of ``iters`` steps."""
+    n, side = train_cfg.batch_size, task.input_size
+    run, _ = flax_runner(task, train_cfg, random_batch(n, side))
+    timed = median_images_per_s({"flax": run}, n, iters, repeats)["flax"]
+    return {**timed, "batch": n, "input": side}
+
+
+def w32_config(cfg: Config) -> Config:
+    """The issue's reference case: HRNet-W32 (official topology, 1/4-resolution head), 11
+    landmarks, 256x256, batch 8, eq. (2)'s MSE, Adam."""
+    return dataclasses.replace(
+        cfg,
+        model=ModelConfig(head="quarter", init="official"),
+        heatmaps=HeatmapConfig(input_size=256, loss="mse", sigma=2.0),
+        train=dataclasses.replace(cfg.train, batch_size=8),
+    )
+
+
+def _with_dtype(model: ModelConfig, dtype: str) -> ModelConfig:
+    return dataclasses.replace(model, dtype=dtype)
+
+
+def against_torch(cfg: Config, cases: list[str], iters: int, repeats: int, threads: int, compile_only: bool = False) -> dict:
+    """Flax and the PyTorch twin, float32 and bf16, timed in one run (interleaved); with
+    ``compile_only`` just flax's compile times (to check a warm compilation cache)."""
+    try:
+        import torch
+
+        from experiments import torch_hrnet
+    except ImportError as e:
+        raise JaxposeInputError(f'--against-torch needs PyTorch ({e}); install it with pip install -e ".[torch]"') from None
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    report: dict = {
+        "devices": [str(d) for d in jax.devices()], "jax": jax.__version__, "torch": torch.__version__,
+        "torch_threads": threads, "iters": iters, "repeats": repeats, "config": {},
+    }
+
+    def landmark_case(c: Config, bf16: bool):
+        c = dataclasses.replace(c, model=_with_dtype(c.model, "bfloat16" if bf16 else "float32"))
+        hm = c.heatmaps
+        if hm.coord_weight:
+            raise JaxposeInputError("--against-torch: the twin has no heatmaps.coord_weight term; set it to 0")
+        loss = lambda out, b: torch_hrnet.landmark_loss(out, b, hm.input_size, hm.loss, hm.sigma)  # noqa: E731
+        return landmark_training(c, len(TANGO_LANDMARKS)), c.train, c.model, len(TANGO_LANDMARKS), loss
+
+    def detector_case(c: Config, bf16: bool):
+        det = c.detector
+        det = dataclasses.replace(det, model=_with_dtype(det.model, "bfloat16" if bf16 else "float32"))
+        c = dataclasses.replace(c, detector=det)
+        margin = c.landmarks.margin
+        loss = lambda out, b: torch_hrnet.detector_loss(out, b, det.input_size, det.sigma, det.size_weight, margin)  # noqa: E731
+        return detector_training(c), det.train, det.model, DETECTOR_OUTPUTS, loss
+
+    builders = {"w32": (landmark_case, w32_config(cfg)), "landmark_net": (landmark_case, cfg), "detector": (detector_case, cfg)}
+    for case in cases:
+        build, case_cfg = builders[case]
+        runners, entry = {}, {}
+        for precision, bf16 in (("fp32", False), ("bf16", True)):
+            task, train_cfg, model_cfg, n_out, loss = build(case_cfg, bf16)
+            n, side = train_cfg.batch_size, task.input_size
+            batch = random_batch(n, side)
+            run, compile_s = flax_runner(task, train_cfg, batch)
+            entry.update({f"compile_{precision}_s": round(compile_s, 2), "batch": n, "input": side})
+            if compile_only:
+                continue
+            net = torch_hrnet.HRNet(dataclasses.replace(model_cfg, dtype="float32"), n_out)
+            flax_n = n_params(task.model, (1, side, side, 1))
+            if torch_hrnet.n_params(net) != flax_n:
+                raise RuntimeError(f"{case}: the PyTorch twin has {torch_hrnet.n_params(net)} parameters, flax {flax_n}")
+            aug = train_cfg.augment
+            torch_step = torch_hrnet.make_train_step(net, loss, train_cfg.lr, aug.brightness, aug.contrast, bf16)
+            torch_batch = {k: torch.from_numpy(v) for k, v in batch.items()}
+
+            def torch_run(iters: int, step=torch_step, b=torch_batch) -> float:
+                t0 = time.perf_counter()
+                for _ in range(iters):
+                    step(b)
+                return time.perf_counter() - t0
+
+            torch_run(2)  # warm-up (allocator, oneDNN primitives)
+            runners[f"flax_{precision}"], runners[f"torch_{precision}"] = run, torch_run
+            entry["params"] = flax_n
+        for name, t in median_images_per_s(runners, n, iters, repeats).items():
+            entry[f"{name}_img_s"] = t["images_per_s"]
+            entry[f"{name}_runs"] = t["runs"]
+        for precision in ("fp32", "bf16") if runners else ():
+            entry[f"ratio_{precision}"] = entry[f"flax_{precision}_img_s"] / entry[f"torch_{precision}_img_s"]
+        print(f"{case}: {json.dumps(entry)}", file=sys.stderr, flush=True)
+        if case == "w32":
+            report.update({k: v for k, v in entry.items()})
+            report["compile_s"] = entry["compile_fp32_s"]
+        else:
+            report["config"][case] = entry
+    return report
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -119,6 +250,15 @@ def main(argv: list[str] | None = None) -> dict:
     add_config_arguments(p)
     p.add_argument("--params-only", action="store_true", help='print {"params": N} of the config\'s landmark model')
     p.add_argument("--train-step", action="store_true", help="time the config's landmark and detector train steps")
+    p.add_argument(
+        "--against-torch", action="store_true",
+        help="time the train steps against a PyTorch twin (torch extra): W32 256^2 batch 8, and the config's nets",
+    )
+    p.add_argument(
+        "--cases", default=",".join(CASES), help=f"comma-separated cases of --against-torch, of {','.join(CASES)}"
+    )
+    p.add_argument("--compile-only", action="store_true", help="--against-torch: only flax's compile times")
+    p.add_argument("--torch-threads", type=int, default=2, help="torch.set_num_threads for --against-torch")
     p.add_argument("--batch", type=int, default=4)
     p.add_argument("--iters", type=int, default=5)
     p.add_argument("--repeats", type=int, default=5, help="timed runs per train step (--train-step)")
@@ -129,7 +269,13 @@ def main(argv: list[str] | None = None) -> dict:
     def landmark_params() -> int:
         return n_params(build_hrnet(cfg.model, len(TANGO_LANDMARKS)), (1, side, side, 1))
 
-    if args.params_only:
+    if args.against_torch:
+        cases = [c for c in args.cases.split(",") if c]
+        unknown = sorted(set(cases) - set(CASES))
+        if unknown or not cases:
+            raise JaxposeInputError(f"--cases {args.cases!r}: expected some of {list(CASES)}")
+        report = against_torch(cfg, cases, args.iters, args.repeats, args.torch_threads, args.compile_only)
+    elif args.params_only:
         report = {"params": landmark_params()}
     elif args.train_step:
         report = {
