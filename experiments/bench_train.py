@@ -152,7 +152,7 @@ def train_step_images_per_s(task, train_cfg, iters: int, repeats: int) -> dict:
     n, side = train_cfg.batch_size, task.window
     run, _ = flax_runner(task, train_cfg, random_batch(n, side))
     timed = median_images_per_s({"flax": run}, n, iters, repeats)["flax"]
-    return {**timed, "batch": n, "input": side}
+    return {**timed, "batch": n, "input": list(side)}
 
 
 def w32_config(cfg: Config) -> Config:
@@ -214,7 +214,7 @@ def against_torch(cfg: Config, cases: list[str], iters: int, repeats: int, threa
             n, side = train_cfg.batch_size, task.window
             batch = random_batch(n, side)
             run, compile_s = flax_runner(task, train_cfg, batch)
-            entry.update({f"compile_{precision}_s": round(compile_s, 2), "batch": n, "input": side})
+            entry.update({f"compile_{precision}_s": round(compile_s, 2), "batch": n, "input": list(side)})
             if compile_only:
                 continue
             net = torch_hrnet.HRNet(dataclasses.replace(model_cfg, dtype="float32"), n_out)

@@ -56,11 +56,11 @@ def test_bench_train_step_times_both_nets_of_the_config(tmp_path, capsys):
     cfg = tmp_path / "c.yaml"
     cfg.write_text(
         f"model: {TINY}\nheatmaps: {{input_size: 64}}\ntrain: {{batch_size: 2}}\n"
-        f"detector: {{model: {TINY}, input_size: 64, train: {{batch_size: 2}}}}\n"
+        f"detector: {{model: {TINY}, input_size: 64, input_height: 32, train: {{batch_size: 2}}}}\n"
     )
     report = bench_train.main(["--train-step", "--config", str(cfg), "--iters", "1", "--repeats", "2"])
-    for net in ("landmark_net", "detector"):
+    for net, window in (("landmark_net", [64, 64]), ("detector", [64, 32])):
         r = report[net]
-        assert (r["batch"], r["input"], len(r["runs"])) == (2, 64, 2)
+        assert (r["batch"], r["input"], len(r["runs"])) == (2, window, 2)
         assert r["images_per_s"] > 0 and min(r["runs"]) <= r["images_per_s"] <= max(r["runs"])
     assert json.loads(capsys.readouterr().out) == report
