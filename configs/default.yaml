@@ -137,7 +137,7 @@ pose:
   huber_scale: delta
   confidence_weighting: false
   max_lm_steps: 3
-  final_lm_steps: 30
+  polish_steps: 10
   rtol: 1.0e-08
   atol: 1.0e-08
   dtype: float64

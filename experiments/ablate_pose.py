@@ -290,9 +290,11 @@ def part_sensitivity(run: Run, settings: AblationConfig, progress: bool) -> dict
     valid = lmp["valid"]
     inf = landmark_influence(lmp["uv"][valid], run.points, run.ds.camera, init["q"][valid], init["t"][valid],
                              lmp["confidence"][valid], config=run.cfg.pose, chunk=settings.batch_size)
-    used = inf["converged"]
+    # A derivative needs a usable pose whose final round converged (the implicit adjoint's premise).
+    used = inf["valid"] & inf["lm_converged"]
     if not used.any():
-        raise JaxposeInputError(f"{run.dir}: no held-out image's refinement converged; no influence to average")
+        raise JaxposeInputError(f"{run.dir}: no held-out image has a valid pose with a converged final round; "
+                                "no influence to average")
     names = read_landmarks(run.dir / "landmarks.json").names
     rot, trans = inf["rotation"][used].mean(0), inf["translation"][used].mean(0)
     figures.influence_bars(names, {"rotation (rad/px)": rot, "translation (S_T/px)": trans},
@@ -364,7 +366,8 @@ def ablation_markdown(result: dict) -> str:
                   "| --- | --- | --- |"]
         for n, r, t in zip(sen["landmarks"], sen["influence_rotation_rad_per_px"], sen["influence_translation_per_px"]):
             lines.append(f"| {n} | {_f(r)} | {_f(t)} |")
-        lines += ["", f"Averaged over the {sen['n_images']} converged held-out images (an outlier's influence is 0).",
+        lines += ["", f"Averaged over the {sen['n_images']} held-out images with a valid pose and a converged final "
+                  "round (an outlier's influence is 0).",
                   "", "| covariance calibration | median actual / predicted | fraction within predicted (0.61 if "
                   "calibrated) | Spearman |", "| --- | --- | --- | --- |"]
         for label, key in (("rotation", "calibration_rotation"), ("translation", "calibration_translation")):

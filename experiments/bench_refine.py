@@ -9,7 +9,8 @@ few percent gross outliers with low confidence), RANSAC PnP initial poses, then
     (pycolmap.refine_absolute_pose, loss scale set to the round's Huber scale);
   * OpenCV solvePnPRefineLM per image on the initial pose's inliers (< ransac_reproj_px);
   * scipy least_squares(loss="huber", f_scale=delta_min) per image (per-coordinate Huber);
-  * the cost of bounding LM steps per round (--steps-sweep);
+  * the cost of bounding LM steps per round (--steps-sweep) and of the final round's
+    polishing steps (--polish-sweep), with the share of valid poses and converged final rounds;
   * correctness on --check-n images against a paper-faithful Ceres SA-LMPE (pyceres, one
     residual block per landmark with HuberLoss(delta)): the same poses to 1e-6 relative.
 Prints a table; the last stdout line is a JSON summary.
@@ -300,22 +301,20 @@ def run(args) -> dict:
     compile_s, jax_s, res = jax_salmpe(config, args.n)
     row(
         f"jaxpose SA-LMPE (warm, max_lm_steps={config.max_lm_steps})", args.n, jax_s, res.q, res.t,
-        compile_s=compile_s, converged=float(res.converged.mean()),
+        compile_s=compile_s, valid=float(res.valid.mean()), lm_converged=float(res.lm_converged.mean()),
         removed_per_image=float((~res.inliers).sum(1).mean()),
     )
 
-    sweep = []
-    for steps in args.steps_sweep:
-        cfg = dataclasses.replace(config, max_lm_steps=steps)
-        c_s, s, r = jax_salmpe(cfg, args.n)
-        sweep.append((steps, c_s, s, r))
-    if sweep:
-        ref = sweep[-1][3]  # the most steps: the bounded runs are measured against it
-        for steps, c_s, s, r in sweep:
+    for field, values in (("max_lm_steps", args.steps_sweep), ("polish_steps", args.polish_sweep)):
+        sweep = [(v, *jax_salmpe(dataclasses.replace(config, **{field: v}), args.n)) for v in values]
+        if not sweep:
+            continue
+        ref = max(sweep, key=lambda x: x[0])[3]  # the most steps: the others are measured against it
+        for value, c_s, s, r in sweep:
             rot, rel_t = _pose_diff(r.q, r.t, ref.q, ref.t)
             row(
-                f"  max_lm_steps={steps}", args.n, s, r.q, r.t, compile_s=c_s,
-                converged=float(r.converged.mean()),
+                f"  {field}={value}", args.n, s, r.q, r.t, compile_s=c_s,
+                valid=float(r.valid.mean()), lm_converged=float(r.lm_converged.mean()),
                 max_rot_diff_vs_most_steps_rad=float(rot.max()), max_rel_t_diff_vs_most_steps=float(rel_t.max()),
             )
 
@@ -393,6 +392,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--steps-sweep", type=lambda s: [int(x) for x in s.split(",") if x], default=[3, 5, 10, 30],
         help="comma-separated max_lm_steps to compare ('' to skip)",
+    )
+    parser.add_argument(
+        "--polish-sweep", type=lambda s: [int(x) for x in s.split(",") if x], default=[0, 5, 10, 20],
+        help="comma-separated polish_steps to compare ('' to skip)",
     )
     parser.add_argument("--n-slow", type=int, default=200, help="images for the slow per-image baselines")
     parser.add_argument("--check-n", type=int, default=200, help="images for the pyceres correctness check")

@@ -170,7 +170,8 @@ def stage_refine(cfg, ds, points, run_dir: Path) -> dict:
     seconds = time.perf_counter() - t_start
     out = {k: np.asarray(v) for k, v in res._asdict().items()}
     atomic_write(run_dir / "refined.npz", lambda p: np.savez(p, **out))
-    return {"seconds_with_compile": seconds, "converged_rate": float(out["converged"].mean())}
+    return {"seconds_with_compile": seconds, "valid_rate": float(out["valid"].mean()),
+            "lm_converged_rate": float(out["lm_converged"].mean())}
 
 
 def _reprojection_errors(uv, points, q, t, camera) -> np.ndarray:
@@ -195,7 +196,9 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds) -
         "init": pose_report(q_gt, t_gt, init["q"][valid], init["t"][valid]),
         "refined": pose_report(q_gt, t_gt, ref["q"][valid], ref["t"][valid]),
         "outliers_per_image": outliers_per_image(lmp["uv"], ref["inliers"], valid),
-        "converged_rate": float(ref["converged"][valid].mean()),
+        # Invalid poses are scored as they are (the challenge scores every image): counted here.
+        "invalid_poses": int((~ref["valid"][valid]).sum()),
+        "lm_converged_rate": float(ref["lm_converged"][valid].mean()),
         "init_success_rate": float(init["success"][valid].mean()),
     }
 
@@ -250,7 +253,9 @@ def write_report(run_dir: Path, metrics: dict, title: str) -> None:
     text = "\n\n".join(
         [
             f"# {title}",
-            f"{metrics['n_images']} held-out images ({metrics.get('skipped_images', 0)} unreadable, skipped).",
+            f"{metrics['n_images']} held-out images ({metrics.get('skipped_images', 0)} unreadable, skipped); "
+            f"{metrics['invalid_poses']} refined poses are flagged invalid (pose.valid_* settings) and scored as "
+            "they are: like the challenge, every image counts in the mean.",
             tables.table1(metrics),
             tables.landmark_line(metrics),
             "## Figures",
@@ -326,6 +331,7 @@ def run_all(cfg: Config, run_dir: Path, progress: bool = True) -> dict:
             for sec in ("detection", "landmarks", "init", "refined")
         },
         "outliers_per_image": float((n * [m["outliers_per_image"] for m in per_fold]).sum() / n.sum()),
+        "invalid_poses": int(sum(m["invalid_poses"] for m in per_fold)),
         "timings_s": {k: float(sum(m["timings_s"][k] for m in per_fold)) for k in per_fold[0]["timings_s"]},
     }
     write_report(run_dir, agg, f"jaxpose {len(per_fold)}-fold cross-validation")

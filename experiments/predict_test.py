@@ -86,7 +86,7 @@ def predict_split(cfg: Config, ds, points, det_vars, lm_vars) -> dict:
     init = ransac_pnp(uv, points, ds.camera.K, ds.camera.dist, conf, cfg.pose)
     res = salmpe(jnp.asarray(uv), jnp.asarray(points), ds.camera, jnp.asarray(init.q), jnp.asarray(init.t),
                  jnp.asarray(conf), config=cfg.pose)
-    return {"q": np.asarray(res.q), "t": np.asarray(res.t), "valid": ok & box_ok}
+    return {"q": np.asarray(res.q), "t": np.asarray(res.t), "readable": ok & box_ok, "valid": np.asarray(res.valid)}
 
 
 def run(run_dir: Path, out: Path) -> dict:
@@ -110,10 +110,14 @@ def run(run_dir: Path, out: Path) -> dict:
         names += ds.filenames
         qs.append(pred["q"])
         ts.append(pred["t"])
-        bad = [ds.filenames[i] for i in np.flatnonzero(~pred["valid"])]
+        bad = [ds.filenames[i] for i in np.flatnonzero(~pred["readable"])]
         if bad:
             log.warning("%d unreadable image(s) in %s get an uninformed pose, e.g. %s", len(bad), split, bad[0])
-        summary["splits"][split] = {"n_images": len(ds), "unreadable": len(bad)}
+        # Every image needs a row: an invalid pose is written as it is, and counted.
+        invalid = [ds.filenames[i] for i in np.flatnonzero(pred["readable"] & ~pred["valid"])]
+        if invalid:
+            log.warning("%d pose(s) in %s are flagged invalid (pose.valid_*), e.g. %s", len(invalid), split, invalid[0])
+        summary["splits"][split] = {"n_images": len(ds), "unreadable": len(bad), "invalid_poses": len(invalid)}
     if not names:
         raise JaxposeInputError(f"{root}: no test split ({', '.join(TEST_SPLITS[detect_layout(root)])})")
     write_submission(out, names, np.concatenate(qs), np.concatenate(ts))

@@ -4,7 +4,9 @@
 
 Input npz: points2d (B, N, 2) 0-based pixels, points3d (N, 3) metres, K (3, 3), optional
 confidence (B, N), optional q_init (B, 4) and t_init (B, 3) (both or neither). Output npz:
-q, t, q_init, t_init, inliers, converged, pose_std. The config file's ``pose:`` section and
+q, t, q_init, t_init, inliers, valid (the pose is usable: jaxpose.pose.validity, the
+``pose.valid_*`` settings), lm_converged (the final round's LM met its tolerance), pose_std.
+An image whose landmarks are degenerate keeps its initial pose, with valid False. The config file's ``pose:`` section and
 ``--set pose.key=value`` (or ``--set key=value``) set RefineConfig. The last stdout line is
 the JSON of the timings in seconds: init_s, compile_s, refine_s (without compilation).
 """
@@ -127,12 +129,14 @@ def refine_file(input_path: str, output_path: str, config: RefineConfig) -> dict
         "q_init": np.asarray(q_init, np.float64),
         "t_init": np.asarray(t_init, np.float64),
         "inliers": np.asarray(result.inliers, bool),
-        "converged": np.asarray(result.converged, bool),
+        "valid": np.asarray(result.valid, bool),
+        "lm_converged": np.asarray(result.lm_converged, bool),
         "pose_std": np.asarray(result.pose_std, np.float64),
     }
     atomic_write(output_path, lambda p: np.savez(p, **out))
     print(
-        f"refined {len(out['q'])} images: {int(out['converged'].sum())} converged, "
+        f"refined {len(out['q'])} images: {int(out['valid'].sum())} valid, "
+        f"{int(out['lm_converged'].sum())} with a converged final round, "
         f"{float((~out['inliers']).sum(1).mean()):.2f} points removed per image",
         file=sys.stderr,
     )

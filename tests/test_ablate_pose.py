@@ -31,7 +31,7 @@ from jaxpose.pose.tuning import TUNED_FIELDS, tune_schedule
 from jaxpose.train.config import AugmentConfig
 from jaxpose.train.loader import stack_samples
 from jaxpose.train.loop import initial_state
-from jaxpose.train.pose_loss import finetune_fns, pose_loss_and_grad, with_pose
+from jaxpose.train.pose_loss import finetune, finetune_fns, pose_loss_and_grad, with_pose
 from jaxpose.train.state import TrainState
 from jaxpose.train.tasks import ground_truth, landmark_task
 
@@ -163,16 +163,25 @@ def small_run(tmp_path_factory):
     return cfg, ds, truth, run
 
 
-def test_one_finetune_step_lowers_the_pose_loss(small_run):
+@pytest.fixture(scope="module")
+def small_task(small_run):
+    """The small run's landmark task without colour jitter (both evaluations of a step see
+    the same images), and an untrained net's variables."""
     cfg, ds, truth, _ = small_run
     task = landmark_task(ds, TANGO_LANDMARKS, cfg, truth)
+    task = dataclasses.replace(task, augment=AugmentConfig(brightness=0.0, contrast=0.0))
+    return task, initial_state(task, cfg.train, 1).variables
+
+
+def test_one_finetune_step_lowers_the_pose_loss(small_run, small_task):
+    cfg, ds, truth, _ = small_run
+    task, variables = small_task
     idx = np.arange(B)
     batch, _ = stack_samples([with_pose(task.sample, ds.q, ds.t)(int(i), None) for i in idx], "test")
-    # No colour jitter: both evaluations see the same images.
-    fns = finetune_fns(task, cfg.heatmaps, "soft_argmax_window", AugmentConfig(brightness=0.0, contrast=0.0))
+    fns = finetune_fns(task, cfg.heatmaps, "soft_argmax_window", task.augment)
     # A small step: the untrained net's maps are near zero, which makes the soft-argmax (a
     # ratio of map values) steep in the weights (Adam at 1e-4 already overshoots here).
-    state = TrainState.create(task.model.apply, initial_state(task, cfg.train, 1).variables, optax.adam(1e-6))
+    state = TrainState.create(task.model.apply, variables, optax.adam(1e-6))
     key = jax.random.key(0)
     q0, t0 = perturbed(ds.q[idx], ds.t[idx], seed=3)  # a fixed initial pose, as RANSAC's is
 
@@ -186,6 +195,37 @@ def test_one_finetune_step_lowers_the_pose_loss(small_run):
     state, _ = fns.update(state, batch, key, jnp.asarray(grad, jnp.float32), jnp.asarray([0.0, 1.0], jnp.float32))
     after, _ = pose_loss(state)
     assert after < before
+
+
+def test_pose_loss_finetuning_is_a_function_of_its_inputs_and_seed(small_run, small_task):
+    """Issue 14 item 5: two runs of a short fine-tuning with the pose loss (RANSAC and SA-LMPE
+    in the loop, loader threads) give the same parameters, losses and poses."""
+    cfg, ds, _, run_dir = small_run
+    task, variables = small_task
+    train_idx, _ = fold_indices(len(ds), 2)
+    sample = with_pose(task.sample, ds.q, ds.t)
+
+    def once():
+        result = finetune(task, variables, sample, train_idx, TANGO_LANDMARKS, ds.camera, hm=cfg.heatmaps,
+                          decoder="soft_argmax_window", pose_config=cfg.pose, steps=2, lr=1e-6, batch_size=B,
+                          heatmap_weight=1.0, pose_weight=1.0, seed=3, workers=2, progress=False)
+        fns = finetune_fns(task, cfg.heatmaps, "soft_argmax_window", task.augment)
+        state = TrainState.create(task.model.apply, result.variables, optax.adam(1e-6))
+        batch, _ = stack_samples([sample(int(i), None) for i in train_idx[:B]], "test")
+        uv, conf, _ = (np.asarray(a) for a in fns.forward(state, batch, jax.random.key(0)))
+        init = ransac_pnp(uv, TANGO_LANDMARKS, ds.camera.K, ds.camera.dist, conf, cfg.pose)
+        res = salmpe(jnp.asarray(uv), jnp.asarray(TANGO_LANDMARKS), ds.camera, jnp.asarray(init.q),
+                     jnp.asarray(init.t), jnp.asarray(conf), config=cfg.pose)
+        return result, np.asarray(res.q), np.asarray(res.t)
+
+    (first, q1, t1), (second, q2, t2) = once(), once()
+    assert first.history == second.history
+    assert all(h["pose_loss"] > 0 for h in first.history)  # the pose term took part
+    leaves1, leaves2 = jax.tree.leaves(first.variables), jax.tree.leaves(second.variables)
+    assert all(np.array_equal(a, b) for a, b in zip(leaves1, leaves2))
+    assert not all(np.array_equal(a, b) for a, b in zip(leaves1, jax.tree.leaves(variables)))  # it trained
+    np.testing.assert_array_equal(q1, q2)
+    np.testing.assert_array_equal(t1, t2)
 
 
 def test_cli_writes_the_sensitivity_part_and_resumes(small_run, capsys):

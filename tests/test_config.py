@@ -49,7 +49,7 @@ def test_exponent_without_a_dot_is_a_float(tmp_path):
         (["detector.model.upsample=-1"], r"config.detector.model: upsample = -1: must be >= 0"),
         (["model.head=full", "model.upsample=1"], r"config.model: upsample = 1: .* 0 with head 'full'"),
         (["model.stem_channels=0"], r"config.model: stem_channels must be >= 1"),
-        (["pose.final_lm_steps=0"], r"pose.final_lm_steps must be >= 1"),
+        (["pose.polish_steps=-1"], r"pose.polish_steps must be >= 0"),
         (["pose.valid_min_points=3"], r"pose.valid_min_points must be >= 4"),
         (["pose.valid_min_spread_px=-1"], r"pose.valid_min_spread_px must be >= 0"),
         (["pose.valid_max_rms_px=0"], r"pose.valid_max_rms_px must be > 0"),

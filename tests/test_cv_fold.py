@@ -92,6 +92,9 @@ def test_metrics_report_and_figures(killed_then_resumed):
     report = (tmp / "run" / "report.md").read_text()
     assert "| Mean E_R (deg) |" in report and "paper, CV on real SPEED" in report
     assert "(1 unreadable, skipped)" in report
+    # Invalid poses are counted and, like the challenge, scored with the others (the next test).
+    assert 0 <= m["invalid_poses"] <= m["n_images"] and 0 <= m["lm_converged_rate"] <= 1
+    assert f"{m['invalid_poses']} refined poses are flagged invalid" in report
     for name in ("detections", "poses", "reprojection_errors", "scores_over_rounds"):
         image = cv2.imread(str(tmp / "run" / "figures" / f"{name}.png"))
         assert image is not None and image.size > 0 and image.std() > 0, name
@@ -108,6 +111,7 @@ def test_refined_poses_score_against_the_labels(killed_then_resumed):
     _, held = fold_indices(len(ds), 2)
     ref = np.load(tmp / "run" / "refined.npz")
     valid = np.load(tmp / "run" / "landmarks_pred.npz")["valid"]
+    assert ref["valid"].dtype == bool and ref["lm_converged"].shape == valid.shape
     m = json.loads((tmp / "run" / "metrics.json").read_text())
     got = pose_report(ds.q[held][valid], ds.t[held][valid], ref["q"][valid], ref["t"][valid])
     assert got["S"] == pytest.approx(m["refined"]["S"])

@@ -91,7 +91,7 @@ def test_lmpe_noiseless_exact_and_vmappable():
                                       jnp.ones(11), jnp.asarray(5.0), cfg))
     )
     res = f(jnp.asarray(q0), jnp.asarray(t0), jnp.asarray(fold["clean"]))
-    assert np.all(np.asarray(res.converged))
+    assert np.all(np.asarray(res.lm_converged))
     np.testing.assert_allclose(np.abs(np.sum(np.asarray(res.q) * fold["q_gt"], 1)), 1, atol=1e-12)
     np.testing.assert_allclose(np.asarray(res.t), fold["t_gt"], rtol=1e-9)
 

@@ -17,10 +17,11 @@ from jaxpose.data.tango import TANGO_LANDMARKS
 from jaxpose.geometry.host import project_np
 from jaxpose.geometry import Camera
 from jaxpose.metrics import rotation_error_rad
-from jaxpose.pose import RefineConfig, Schedule, salmpe, salmpe_jit
+from jaxpose.errors import JaxposeInputError
+from jaxpose.pose import RefineConfig, Schedule, ransac_pnp, salmpe, salmpe_jit
 
 B = 8
-CFG = RefineConfig(max_lm_steps=10)
+CFG = RefineConfig()  # the defaults: the final round is polished to LM's tolerance
 CAMERA = Camera.speed()
 
 
@@ -59,7 +60,7 @@ def test_noiseless_gives_exact_pose(noisy):
     res = run(fold["clean"], q0, t0, fold["confidence"])
     rot, rel_t = pose_errors(res, fold)
     assert rot.max() < 1e-8 and rel_t.max() < 1e-8
-    assert res.converged.all() and res.inliers.all()
+    assert res.lm_converged.all() and res.inliers.all()
 
 
 def _reference_pose(z, kept, q_start, t_start, a):
@@ -80,7 +81,7 @@ def _reference_pose(z, kept, q_start, t_start, a):
 
 def test_noise_on_par_with_float64_reference(noisy):
     fold, _, _, res = noisy
-    assert res.converged.all() and res.inliers.all()
+    assert res.lm_converged.all() and res.inliers.all()
     for b in range(B):  # the last round fits all points with delta = delta_min
         q_ref, t_ref = _reference_pose(fold["points2d"][b], res.round_inliers[b, -2], fold["q_gt"][b],
                                        fold["t_gt"][b], CFG.delta_min)
@@ -116,7 +117,7 @@ def test_vmapped_equals_per_image(noisy):
         np.testing.assert_array_equal(one.inliers[0], res.inliers[b])
         # Not the LM step count: near the minimum, which rounding-level differences make LM
         # accept or reject varies with the kernels, not with the pose.
-        assert one.converged[0] == res.converged[b]
+        assert one.lm_converged[0] == res.lm_converged[b]
 
 
 def test_degenerate_images_are_flagged_and_do_not_affect_the_batch(noisy):
@@ -130,14 +131,82 @@ def test_degenerate_images_are_flagged_and_do_not_affect_the_batch(noisy):
     out = run(z, q_init, t_init, fold["confidence"])
     for name, value in out._asdict().items():
         assert not np.any(np.isnan(value)), name
-    assert not out.converged[:4].any() and out.converged[4:].all()
+    assert not out.lm_converged[:4].any() and out.lm_converged[4:].all()
+    assert not out.valid[:4].any() and out.valid[4:].all()
     np.testing.assert_allclose(out.q[:3], q_init[:3] * np.sign(q_init[:3, :1]), atol=1e-12)
     np.testing.assert_allclose(out.t[:3], t_init[:3])
     np.testing.assert_array_equal(out.q[3], [1.0, 0.0, 0.0, 0.0])
     assert not out.inliers[:4].any() and np.isinf(out.pose_std[:4]).all()
     assert not out.inliers[4, [0, 5]].any()
-    for name in ("q", "t", "pose_std", "inliers", "num_steps"):
+    for name in ("q", "t", "pose_std", "inliers", "valid", "lm_converged", "num_steps"):
         np.testing.assert_array_equal(getattr(out, name)[5:], getattr(res, name)[5:])
+
+
+# --- bad input (issue 14): each case in image 0 of a batch whose other 7 are clean ------------
+
+BAD_INPUTS = ("one_pixel", "collinear", "three_finite", "all_nan", "times_1e30", "permuted", "one_1000px_off",
+              "init_behind", "init_1000x_far")
+
+
+def _bad_image(case, fold, q0, t0):
+    """Image 0's landmarks and initial pose for ``case``: RANSAC's (as the refine CLI runs it)
+    unless the case is about the initial pose."""
+    z = fold["points2d"][0].copy()
+    if case == "one_pixel":
+        z[:] = z[0]
+    elif case == "collinear":
+        z = z[0] + np.linspace(0, 1, 11)[:, None] * (z[1] - z[0])
+    elif case == "three_finite":
+        z[3:] = np.nan
+    elif case == "all_nan":
+        z[:] = np.nan
+    elif case == "times_1e30":
+        z *= 1e30
+    elif case == "permuted":
+        z = z[np.random.default_rng(0).permutation(11)]
+    elif case == "one_1000px_off":
+        z[2] += 1000.0 * np.array([0.6, 0.8])
+    if case == "init_behind":
+        return z, q0[0], -t0[0]
+    if case == "init_1000x_far":
+        return z, q0[0], 1000 * t0[0]
+    init = ransac_pnp(z[None], TANGO_LANDMARKS, SPEED_K, None, fold["confidence"][:1], CFG)
+    return z, init.q[0], init.t[0]
+
+
+@pytest.mark.parametrize("case", BAD_INPUTS)
+def test_bad_input_is_flagged_and_leaves_the_batch_alone(noisy, case):
+    fold, q0, t0, res = noisy
+    z, q_init, t_init = fold["points2d"].copy(), q0.copy(), t0.copy()
+    z[0], q_init[0], t_init[0] = _bad_image(case, fold, q0, t0)
+    out = run(z, q_init, t_init, fold["confidence"])
+    for name, value in out._asdict().items():
+        assert not np.any(np.isnan(value)), name
+    # The clean images come back valid with the poses they get without the bad one.
+    assert out.valid[1:].all() and res.valid[1:].all()
+    for name in ("q", "t", "inliers", "valid", "lm_converged", "pose_std"):
+        np.testing.assert_array_equal(getattr(out, name)[1:], getattr(res, name)[1:], err_msg=name)
+    rot, rel_t = pose_errors(jax.tree.map(lambda a: a[:1], out), jax.tree.map(lambda a: a[:1], fold))
+    if case == "one_1000px_off":  # the landmark is dropped, the pose is as good as the others'
+        assert out.valid[0] and not out.inliers[0, 2] and out.inliers[0].sum() == 10
+        assert np.degrees(rot[0]) < 0.5 and rel_t[0] < 0.02
+    elif case == "init_1000x_far":  # far outside the depth range, and LM does not come back
+        assert not out.valid[0]
+    else:
+        assert not out.valid[0]
+    if case in ("one_pixel", "collinear", "three_finite", "all_nan", "init_behind"):
+        # Not solved: the initial pose comes back, no inliers, no uncertainty.
+        np.testing.assert_allclose(out.t[0], t_init[0])
+        assert not out.lm_converged[0] and not out.inliers[0].any() and np.isinf(out.pose_std[0]).all()
+
+
+def test_zero_focal_length_names_K(noisy):
+    fold, q0, t0, _ = noisy
+    K = SPEED_K.copy()
+    K[0, 0] = 0.0
+    camera = Camera(K=K, dist=np.zeros(5), width=1920, height=1200)
+    with pytest.raises(JaxposeInputError, match="K"):
+        salmpe(jnp.asarray(fold["points2d"]), jnp.asarray(TANGO_LANDMARKS), camera, jnp.asarray(q0), jnp.asarray(t0))
 
 
 def test_close_range_keeps_landmarks_in_front():
@@ -146,7 +215,7 @@ def test_close_range_keeps_landmarks_in_front():
     res = run(fold["points2d"], q0, t0, fold["confidence"])
     R = Rotation.from_quat(res.q, scalar_first=True).as_matrix()
     depth = np.einsum("bij,nj->bni", R, TANGO_LANDMARKS)[..., 2] + res.t[:, None, 2]
-    assert np.all(depth[res.inliers] > 0) and res.converged.mean() >= 0.5
+    assert np.all(depth[res.inliers] > 0) and res.lm_converged.mean() >= 0.5
 
 
 def test_pose_std_grows_with_noise(noisy):
@@ -163,7 +232,11 @@ def test_pose_std_grows_with_noise(noisy):
 
 # --- gradients ------------------------------------------------------------------------
 
-GRAD_B = 2
+# At the default settings: two images without gross outliers, one with two, and one without
+# usable landmarks (it must not disturb the others' gradients with respect to the shared
+# landmarks and K).
+GRAD_B = 4
+GRAD_CFG = RefineConfig()
 
 
 @pytest.fixture(scope="module")
@@ -171,57 +244,70 @@ def grad_problem():
     # Most residuals beyond delta_min = 1 px (the linear zone), none near eps_min = 4 px.
     fold = make_fold(GRAD_B, seed=12, outlier_rate=0.0, noise_px=0.6, range_m=(4.0, 8.0))
     q0, t0 = perturbed_init(fold)
+    z = fold["points2d"].copy()
+    z[2, [1, 8]] += 40.0 * np.array([0.6, -0.8])
+    z[3] = np.nan
     rng = np.random.default_rng(3)
     weights = (jnp.asarray(rng.normal(size=(GRAD_B, 4))), jnp.asarray(rng.normal(size=(GRAD_B, 3))))
     theta = {
-        "points2d": jnp.asarray(fold["points2d"]),
+        "points2d": jnp.asarray(z),
         "points3d": jnp.asarray(TANGO_LANDMARKS),
         "K": jnp.asarray(SPEED_K),
-        "delta0": jnp.asarray(5.0),
+        "delta_min": jnp.asarray(GRAD_CFG.delta_min),  # the final round's Huber scale
     }
-    return fold, q0, t0, weights, theta
+    return q0, t0, weights, theta
 
 
 _VALUE_AND_GRAD = {}
 
 
 def value_and_grad(mode, grad_problem):
+    """jit(value_and_grad) of <w, (q, t)> of the batch, with the masks as auxiliary output."""
     if mode not in _VALUE_AND_GRAD:
-        _, q0, t0, (wq, wt), _ = grad_problem
-        cfg = dataclasses.replace(CFG, adjoint=mode, t_max=4, max_lm_steps=40, rtol=1e-12, atol=1e-12)
+        q0, t0, (wq, wt), _ = grad_problem
+        cfg = dataclasses.replace(GRAD_CFG, adjoint=mode)
         schedule = Schedule.from_config(cfg)
 
         def loss(theta):
-            sched = schedule._replace(delta0=theta["delta0"])  # final delta = delta0 0.7^3
             conf = jnp.ones((GRAD_B, 11))
             res = salmpe_jit(theta["points2d"], theta["points3d"], theta["K"], None, jnp.asarray(q0),
-                             jnp.asarray(t0), conf, sched, config=cfg)
-            return jnp.sum(wq * res.q) + jnp.sum(wt * res.t)
+                             jnp.asarray(t0), conf, schedule._replace(delta_min=theta["delta_min"]), config=cfg)
+            return jnp.sum(wq * res.q) + jnp.sum(wt * res.t), (res.round_inliers, res.lm_converged, res.valid)
 
-        _VALUE_AND_GRAD[mode] = jax.jit(jax.value_and_grad(loss))
+        _VALUE_AND_GRAD[mode] = jax.jit(jax.value_and_grad(loss, has_aux=True))
     return _VALUE_AND_GRAD[mode]
 
 
-# The unrolled mode's compilation takes 25-70 s here: it and test_pose_lmpe's unrolled LMPE
+# The unrolled mode's compilation takes minutes here: it and test_pose_lmpe's unrolled LMPE
 # gradient check are marked slow (pytest -m slow).
 @pytest.mark.parametrize("mode", ["implicit", pytest.param("unrolled", marks=pytest.mark.slow)])
-def test_gradients_match_finite_differences(grad_problem, mode):
+def test_gradients_match_finite_differences_at_the_defaults(grad_problem, mode):
+    """Issue 15: the final round is polished to its optimum, so the implicit adjoint's
+    gradients agree with central differences of the same function to 1e-4 relative."""
     theta = grad_problem[-1]
     f = value_and_grad(mode, grad_problem)
-    _, grads = f(theta)
+    (_, (masks, lm_converged, valid)), grads = f(theta)
+    assert np.asarray(lm_converged[:3]).all() and np.asarray(valid[:3]).all() and not valid[3]
+    assert not np.asarray(masks[2, -1, [1, 8]]).any()  # the outliers are out
+    for name, g in grads.items():
+        assert np.all(np.isfinite(np.asarray(g))), name
     rng = np.random.default_rng(4)
-    # The solves stop at ~1e-10 relative (float64 loss noise), so each step is large enough
-    # for that noise to stay far below the difference quotient, and small enough for its
-    # truncation error (checked: 2e-8 relative for delta0 at 1e-2).
-    steps = {"points2d": 1e-2, "points3d": 1e-4, "K": 1e-1, "delta0": 1e-2}
+    # The polished solves end on a Newton step (quadratic convergence), far more exact than
+    # these steps' difference quotients need; the steps are small so that no residual crosses
+    # the Huber kink (where the solution is only C^1) and no mask changes.
+    steps = {"points2d": 1e-4, "points3d": 1e-6, "K": 1e-3, "delta_min": 1e-5}
     for name, h in steps.items():
-        v = rng.normal(size=np.shape(theta[name]))
-        if name == "K":  # fx, fy, cx, cy only
-            v = v * np.array([[1, 0, 1], [0, 1, 1], [0, 0, 0]])
-        v = jnp.asarray(v)
-        plus, _ = f({**theta, name: theta[name] + h * v})
-        minus, _ = f({**theta, name: theta[name] - h * v})
-        fd = float((plus - minus) / (2 * h))
-        analytic = float(jnp.sum(grads[name] * v))
-        assert abs(fd) > 1e-6, name  # the direction matters
-        np.testing.assert_allclose(analytic, fd, rtol=1e-3, err_msg=name)
+        for _ in range(2):
+            v = rng.normal(size=np.shape(theta[name]))
+            if name == "K":  # fx, fy, cx, cy only
+                v = v * np.array([[1, 0, 1], [0, 1, 1], [0, 0, 0]])
+            v = jnp.asarray(np.nan_to_num(v * np.isfinite(np.asarray(theta[name]))))
+            (plus, (m_plus, _, _)), _ = f({**theta, name: theta[name] + h * v})
+            (minus, (m_minus, _, _)), _ = f({**theta, name: theta[name] - h * v})
+            # No point changed its inlier status in any round.
+            np.testing.assert_array_equal(m_plus, masks, err_msg=name)
+            np.testing.assert_array_equal(m_minus, masks, err_msg=name)
+            fd = float((plus - minus) / (2 * h))
+            analytic = float(jnp.sum(jnp.where(jnp.isfinite(theta[name]), grads[name], 0.0) * v))
+            assert abs(fd) > 1e-6, name  # the direction matters
+            np.testing.assert_allclose(analytic, fd, rtol=1e-4, err_msg=name)

@@ -30,9 +30,10 @@ def test_round_trip(corr, tmp_path, capsys):
     with np.load(out) as res:
         assert {k: res[k].shape for k in res.files} == {
             "q": (8, 4), "t": (8, 3), "q_init": (8, 4), "t_init": (8, 3), "inliers": (8, 11),
-            "converged": (8,), "pose_std": (8, 6),
+            "valid": (8,), "lm_converged": (8,), "pose_std": (8, 6),
         }
-        assert res["inliers"].dtype == bool and res["converged"].dtype == bool
+        assert all(res[k].dtype == bool for k in ("inliers", "valid", "lm_converged"))
+        assert res["valid"].all() and res["lm_converged"].all()
         rot = 2 * np.arccos(np.clip(np.abs(np.sum(res["q"] * fold["q_gt"], 1)), 0, 1))
         assert np.degrees(rot).max() < 3.0
         q_init, t_init = res["q_init"], res["t_init"]
@@ -86,8 +87,8 @@ def test_unknown_setting_names_valid_keys(corr, tmp_path, capsys):
 
 def test_bench_jax_path(capsys):
     """The benchmark's JAX, OpenCV and scipy paths on a tiny set (no bench extra needed)."""
-    assert bench_refine.main(["--n", "8", "--repeats", "1", "--steps-sweep", "", "--n-slow", "4",
-                              "--skip-ceres", "--max-lm-steps", "8"]) == 0
+    assert bench_refine.main(["--n", "8", "--repeats", "1", "--steps-sweep", "", "--polish-sweep", "",
+                              "--n-slow", "4", "--skip-ceres", "--max-lm-steps", "8"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     by_method = {r["method"].split(" (")[0]: r for r in summary["rows"]}
     assert by_method["jaxpose SA-LMPE"]["S"] < by_method["RANSAC PnP"]["S"]
@@ -96,7 +97,7 @@ def test_bench_jax_path(capsys):
 def test_bench_ceres_check(capsys):
     pytest.importorskip("pycolmap")
     pytest.importorskip("pyceres")
-    assert bench_refine.main(["--n", "8", "--repeats", "1", "--steps-sweep", "", "--n-slow", "4",
-                              "--check-n", "8", "--max-lm-steps", "8"]) == 0
+    assert bench_refine.main(["--n", "8", "--repeats", "1", "--steps-sweep", "", "--polish-sweep", "",
+                              "--n-slow", "4", "--check-n", "8", "--max-lm-steps", "8"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["check"]["pass_1e-6"] and summary["check"]["inlier_masks_differ"] == 0

@@ -49,10 +49,11 @@ class RefineConfig:
     # (Tolerances much below 1e-8 are not met: at the minimum, float64 noise in the loss makes
     # LM reject its steps until max_lm_steps.)
     max_lm_steps: int = 3
-    # The final round's own bound: it runs until LM's tolerance is met (the implicit adjoint
-    # differentiates its optimality condition, which holds only at its optimum), at most this
-    # many steps. Sized from measurements (bench_refine --final-sweep); see README.
-    final_lm_steps: int = 30
+    # The final round runs to LM's tolerance (the implicit adjoint differentiates its
+    # optimality condition, which holds only at its optimum): Newton steps with the robust
+    # loss's curvature (lmpe.polish), at most this many (0: none), before its LM. Sized from
+    # measurements (bench_refine --polish-sweep); see README.
+    polish_steps: int = 10
     rtol: float = 1e-8
     atol: float = 1e-8
     dtype: Literal["float64", "float32"] = "float64"
@@ -91,7 +92,7 @@ class RefineConfig:
         for key in positive:
             if not getattr(self, key) > 0:
                 raise JaxposeInputError(f"pose.{key} must be > 0, got {getattr(self, key)!r}")
-        for key in ("mask_softness_px", "valid_min_spread_px"):
+        for key in ("mask_softness_px", "valid_min_spread_px", "polish_steps"):
             if not getattr(self, key) >= 0:
                 raise JaxposeInputError(f"pose.{key} must be >= 0, got {getattr(self, key)!r}")
         if not self.valid_max_depth_m > self.valid_min_depth_m:
@@ -104,7 +105,7 @@ class RefineConfig:
         for key in ("lambda_delta", "lambda_eps"):
             if not 0 < getattr(self, key) <= 1:
                 raise JaxposeInputError(f"pose.{key} must be in (0, 1], got {getattr(self, key)!r}")
-        for key in ("t_max", "max_lm_steps", "final_lm_steps", "ransac_iterations"):
+        for key in ("t_max", "max_lm_steps", "ransac_iterations"):
             if not getattr(self, key) >= 1:
                 raise JaxposeInputError(f"pose.{key} must be >= 1, got {getattr(self, key)!r}")
 

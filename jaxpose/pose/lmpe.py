@@ -45,7 +45,7 @@ from jaxpose.geometry import (
     rotvec_to_rotmat,
 )
 from jaxpose.pose.config import RefineConfig
-from jaxpose.pose.normal_cholesky import NormalCholesky
+from jaxpose.pose.normal_cholesky import NormalCholesky, cho_solve_entries, cholesky_entries
 
 MIN_DEPTH = 1e-6
 PENALTY_PX = 1e6
@@ -64,7 +64,7 @@ class Problem(NamedTuple):
 class LMPEResult(NamedTuple):
     q: Float[Array, "*b 4"]
     t: Float[Array, "*b 3"]
-    converged: Bool[Array, "*b"]
+    lm_converged: Bool[Array, "*b"]
     num_steps: Int[Array, "*b"]
 
 
@@ -150,13 +150,11 @@ def _pose(y: Float[Array, 6], R_ref: Float[Array, "3 3"]):
     return rotvec_to_rotmat(y[:3]) @ R_ref, y[3:]
 
 
-def _residuals_and_jacobian(y: Float[Array, 6], args):
-    """The robust residuals (eu, ev) and their Jacobian in y, each a list of 6 (n,) columns.
-
-    Closed form through the chain y -> P = exp(omega) R_ref X + t -> r -> e, exact (so the
-    adjoints, which differentiate it again, stay exact); only dR/domega, a 3 x 3 x 3 array per
-    image, is by autodiff of Rodrigues' formula."""
-    problem, R_ref, a = args
+def _linearise(y: Float[Array, 6], args):
+    """The pieces both Jacobians are built from: the raw residuals (ru, rv), whether each
+    point is in front, its (clamped) depth d, d * dr/dP (2 x 3, entry by entry), dP/domega
+    (3 columns of 3 components), which points are kept and the square roots of their weights."""
+    problem, R_ref, _ = args
     rotation = lambda w: rotvec_to_rotmat(w) @ R_ref
     R, t = rotation(y[:3]), y[3:]
     dR = jax.jacfwd(rotation)(y[:3])  # dR[i, j, k] = dR_ij / domega_k
@@ -164,14 +162,24 @@ def _residuals_and_jacobian(y: Float[Array, 6], args):
     ru, rv, front, depth, depth_dr_dP = _residual_uv(_camera_points(R, t, X), problem)
     kept = problem.weight > 0
     sqrt_w = jnp.sqrt(jnp.where(kept, problem.weight, 1.0))
-    f, de_dr = _huber_jacobian(ru, rv, a)
+    dP_domega = [_rotate(dR[:, :, k], X) for k in range(3)]
+    return ru, rv, front, depth, depth_dr_dP, dP_domega, kept, sqrt_w
+
+
+def _residuals_and_jacobian(y: Float[Array, 6], args):
+    """The robust residuals (eu, ev) and their Jacobian in y, each a list of 6 (n,) columns.
+
+    Closed form through the chain y -> P = exp(omega) R_ref X + t -> r -> e, exact (so the
+    adjoints, which differentiate it again, stay exact); only dR/domega, a 3 x 3 x 3 array per
+    image, is by autodiff of Rodrigues' formula."""
+    ru, rv, front, depth, depth_dr_dP, dP_domega, kept, sqrt_w = _linearise(y, args)
+    f, de_dr = _huber_jacobian(ru, rv, args[2])
     behind = kept & ~front
     penalty = jnp.asarray(PENALTY_PX, ru.dtype)
     e = tuple(jnp.where(behind, penalty, jnp.where(kept, sqrt_w * f * r, 0.0)) for r in (ru, rv))
     # Rows of points that are excluded or carry the (constant) penalty are 0.
     row_scale = jnp.where(kept & front, sqrt_w, 0.0)
     depth_de_dP = [[row_scale * d for d in row] for row in _matmul(de_dr, depth_dr_dP)]
-    dP_domega = [_rotate(dR[:, :, k], X) for k in range(3)]
     depth_de_domega = _matmul(depth_de_dP, [list(col) for col in zip(*dP_domega)])
     # Each entry ends in the division by the depth on purpose: XLA:CPU duplicates cheap
     # elementwise producers into every consumer, and J has ~30 in an LM step (the trust
@@ -214,10 +222,86 @@ def _tolerances(config: RefineConfig, dtype) -> tuple[float, float]:
     return max(config.rtol, floor), max(config.atol, floor)
 
 
+def _newton_system(y: Float[Array, 6], args) -> tuple[Float[Array, 6], Float[Array, "6 6"]]:
+    """Gradient and curvature of the round's objective 0.5 sum_i w_i rho(s_i): g = sum w rho' J^T r
+    and H = sum w J^T (rho' I + 2 rho'' r r^T) J with J = dr_i/dy (Ceres' robust-loss curvature,
+    which the rescaled residuals' Gauss-Newton matrix overstates in the linear zone; the
+    projection's own second derivative is left out, as in Gauss-Newton)."""
+    ru, rv, front, depth, depth_dr_dP, dP_domega, kept, sqrt_w = _linearise(y, args)
+    a = args[2]
+    s = ru * ru + rv * rv
+    outer = s > a * a
+    root = jnp.sqrt(jnp.where(outer, s, a * a))
+    rho1 = jnp.where(outer, a / root, 1.0)
+    rho2 = jnp.where(outer, -0.5 * a / (root * root * root), 0.0)
+    w = jnp.where(kept & front, sqrt_w * sqrt_w, 0.0)
+    depth_dr_domega = _matmul(depth_dr_dP, [list(col) for col in zip(*dP_domega)])
+    J = [[d / depth for d in depth_dr_domega[i] + depth_dr_dP[i]] for i in range(2)]  # J[c][k]
+    g = jnp.stack([jnp.sum(w * rho1 * (ru * J[0][k] + rv * J[1][k])) for k in range(6)])
+    rJ = [ru * J[0][k] + rv * J[1][k] for k in range(6)]
+    H = jnp.stack([
+        jnp.stack([jnp.sum(w * (rho1 * (J[0][k] * J[0][m] + J[1][k] * J[1][m]) + 2 * rho2 * rJ[k] * rJ[m]))
+                   for m in range(6)])
+        for k in range(6)
+    ])
+    return g, H
+
+
+def _robust_loss(y: Float[Array, 6], args) -> Float[Array, ""]:
+    eu, ev = robust_residuals(y, args)
+    return 0.5 * jnp.sum(eu * eu + ev * ev)
+
+
+# Step lengths a polishing step tries along the Newton direction, longest first: the
+# curvature model is exact only where no residual crosses the Huber kink along the step.
+POLISH_STEP_LENGTHS = (1.0, 0.5, 0.25, 0.125)
+
+
+def polish(y0: Float[Array, 6], args, config: RefineConfig) -> tuple[Float[Array, 6], Bool[Array, ""]]:
+    """Newton steps with the robust loss's curvature (`_newton_system`) from y0, each the
+    longest of POLISH_STEP_LENGTHS that lowers the loss, until a step is within LM's
+    tolerance (then converged is True) or none lowers it, at most ``config.polish_steps``.
+    The final round's LM starts from here: it converges linearly in the Huber loss's linear
+    zone (module docstring), these steps about quadratically. With the implicit adjoint the
+    start of a solve carries no derivative, so the steps are a while loop outside autodiff;
+    unrolled, a fixed number of steps (the later ones no-ops) that autodiff goes through."""
+    rtol, atol = _tolerances(config, y0.dtype)
+    lengths = jnp.asarray(POLISH_STEP_LENGTHS, y0.dtype)
+
+    def step(carry):
+        y, converged, stuck, k = carry
+        g, H = _newton_system(y, args)
+        d = -cho_solve_entries(cholesky_entries(H), g)
+        d = jnp.where(jnp.all(jnp.isfinite(d)), d, 0.0)
+        losses = jax.vmap(lambda s: _robust_loss(y + s * d, args))(lengths)
+        lower = losses < _robust_loss(y, args)
+        s = lengths[jnp.argmax(lower)]
+        done = converged | stuck
+        small = jnp.all(jnp.abs(s * d) <= atol + rtol * jnp.abs(y))
+        y = jnp.where(done | ~jnp.any(lower), y, y + s * d)
+        return y, converged | (~stuck & small), stuck | ~jnp.any(lower), k + 1
+
+    start = (y0, jnp.asarray(False), jnp.asarray(False), jnp.asarray(0))
+    if config.adjoint == "implicit":
+        y, converged, _, _ = jax.lax.while_loop(
+            lambda c: ~(c[1] | c[2]) & (c[3] < config.polish_steps), step, jax.lax.stop_gradient(start)
+        )
+    else:
+        y, converged, _, _ = jax.lax.fori_loop(0, config.polish_steps, lambda _, c: step(c), start)
+    return y, converged
+
+
 def solve_round(
-    R0: Float[Array, "3 3"], t0: Float[Array, 3], problem: Problem, a: Float[Array, ""], config: RefineConfig
+    R0: Float[Array, "3 3"],
+    t0: Float[Array, 3],
+    problem: Problem,
+    a: Float[Array, ""],
+    config: RefineConfig,
+    polished: bool = False,
 ) -> tuple[Float[Array, "3 3"], Float[Array, 3], Bool[Array, ""], Int[Array, ""]]:
-    """One LMPE solve from (R0, t0) with Huber scale ``a``: (R, t, converged, LM steps)."""
+    """One LMPE solve from (R0, t0) with Huber scale ``a``: (R, t, converged, LM steps);
+    ``polished``: LM starts from `polish`'s point instead (converged if either met LM's
+    tolerance)."""
     rtol, atol = _tolerances(config, t0.dtype)
     # Normal equations + Cholesky (unrolled, see NormalCholesky): several times faster under
     # vmap on CPU than the default QR, and J^T J of a pose with the damping added is well
@@ -230,11 +314,15 @@ def solve_round(
         else optx.RecursiveCheckpointAdjoint(checkpoints=config.max_lm_steps)
     )
     y0 = jnp.concatenate([jnp.zeros(3, t0.dtype), t0])
+    args = (problem, R0, a)
+    polished_ok = jnp.asarray(False)
+    if polished:
+        y0, polished_ok = polish(y0, args, config)
     sol = optx.least_squares(
         robust_residuals,
         solver,
         y0,
-        args=(problem, R0, a),
+        args=args,
         max_steps=config.max_lm_steps,
         adjoint=adjoint,
         throw=False,
@@ -244,7 +332,7 @@ def solve_round(
     # (a later round with the same delta and mask) float noise in the loss rejects every
     # step: a solve that stayed within tolerance of its start has converged as well.
     settled = jnp.all(jnp.abs(sol.value - y0) <= atol + rtol * jnp.abs(y0))
-    return R, t, (sol.result == optx.RESULTS.successful) | settled, sol.stats["num_steps"]
+    return R, t, (sol.result == optx.RESULTS.successful) | settled | polished_ok, sol.stats["num_steps"]
 
 
 def huber_scale(delta: Float[Array, ""], config: RefineConfig) -> Float[Array, ""]:

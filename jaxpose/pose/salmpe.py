@@ -8,10 +8,17 @@ fewer than 4 points is not made (the pose would no longer be determined). H_t is
 weight per point, 0 or 1; with ``mask_softness_px`` > 0 a smooth step in [0, 1] instead
 (a point is an inlier while its weight is >= 1/2).
 
-Degenerate images (fewer than 4 usable points, non-finite inputs, every usable point
-behind the camera at the initial pose) return their initial pose with converged=False.
-They still run, on a well-posed stand-in problem, so that no NaN reaches their outputs or
-the gradients with respect to the landmarks and K that the batch shares.
+Each round's LM is bounded by ``max_lm_steps``; the final round first runs Newton steps
+with the robust loss's curvature (`lmpe.polish`, at most ``polish_steps``) to LM's
+tolerance, so that its LM converges (``lm_converged``) and the implicit adjoint, which
+differentiates its optimality condition, is exact.
+
+Degenerate images (fewer than 4 usable points, or all of them (nearly) coincident or
+collinear, non-finite inputs, every usable point behind the camera at the initial pose)
+return their initial pose with valid=False and lm_converged=False. They still run, on a
+well-posed stand-in problem, so that no NaN reaches their outputs or the gradients with
+respect to the landmarks and K that the batch shares. Every other image gets its refined
+pose and ``valid`` by the criteria of jaxpose.pose.validity.
 """
 
 from __future__ import annotations
@@ -34,6 +41,7 @@ from jaxpose.geometry import (
     transform,
 )
 from jaxpose.pose.config import RefineConfig
+from jaxpose.pose.validity import image_spread_px, is_valid
 from jaxpose.pose.lmpe import (
     MIN_DEPTH,
     Problem,
@@ -66,7 +74,11 @@ class SALMPEResult(NamedTuple):
     q: Float[Array, "batch 4"]  # scalar-first body -> camera
     t: Float[Array, "batch 3"]  # metres
     inliers: Bool[Array, "batch n"]  # H_tmax
-    converged: Bool[Array, " batch"]  # valid image and the final round's LM converged
+    # The pose is usable: RefineConfig's valid_* criteria (jaxpose.pose.validity) hold.
+    valid: Bool[Array, " batch"]
+    # The final round's LM met its tolerance (the implicit adjoint's premise); False for an
+    # image that was not solved. This was ``converged``: renamed, as it says nothing of validity.
+    lm_converged: Bool[Array, " batch"]
     num_steps: Int[Array, " batch"]  # LM steps over all rounds
     round_q: Float[Array, "batch rounds 4"]  # T_1 .. T_tmax
     round_t: Float[Array, "batch rounds 3"]
@@ -114,40 +126,54 @@ def _salmpe_one(points2d, confidence, q0, t0, points3d, K, dist, schedule: Sched
     t_init = jnp.where(init_ok, t0, 0.0)
     R_init = quat_to_rotmat(q_init)
     kept0 = ok2d & ok3d & jnp.isfinite(confidence) & (transform(R_init, t_init, X)[:, 2] > MIN_DEPTH)
-    valid = init_ok & (jnp.sum(kept0) >= MIN_POINTS)
+    # An image whose problem has no isolated minimum (too few points, or all coincident or
+    # collinear) is not solved: its implicit adjoint would divide by a singular matrix.
+    spread = jax.lax.stop_gradient(image_spread_px(z, kept0, jnp))
+    solvable = init_ok & (jnp.sum(kept0) >= MIN_POINTS) & (spread >= config.valid_min_spread_px)
 
-    # Stand-in for an invalid image: the landmarks seen noiselessly from straight ahead.
+    # Stand-in for an unsolvable image: the landmarks seen noiselessly from straight ahead.
     t_stand = jnp.zeros(3, X.dtype).at[2].set(1.0 + 2.0 * jnp.max(jnp.abs(X)))
     z_stand = jax.lax.stop_gradient(camera_to_pixels(X + t_stand, K, dist))
-    z = jnp.where(valid, z, z_stand)
-    R_start = jnp.where(valid, R_init, jnp.eye(3, dtype=X.dtype))
-    t_start = jnp.where(valid, t_init, t_stand)
-    kept_start = jnp.where(valid, kept0, ok3d)
+    z = jnp.where(solvable, z, z_stand)
+    R_start = jnp.where(solvable, R_init, jnp.eye(3, dtype=X.dtype))
+    t_start = jnp.where(solvable, t_init, t_stand)
+    kept_start = jnp.where(solvable, kept0, ok3d)
     base_weight = conf if config.confidence_weighting else jnp.ones_like(conf)
     droppable = conf < config.gate_confidence if config.confidence_gate else jnp.ones_like(kept0)
 
-    def round_(carry, _):
+    def round_(carry, final: bool):
         R, t, keep, delta, eps = carry
         problem = Problem(z, X, K, dist, base_weight * keep)
-        R, t, ok, steps = solve_round(R, t, problem, huber_scale(delta, config), config)
+        R, t, ok, steps = solve_round(R, t, problem, huber_scale(delta, config), config, polished=final)
         r, _ = reprojection(R, t, problem)
         keep = _keep_weights(keep, r, eps, droppable, config.mask_softness_px)
         delta = jnp.maximum(schedule.delta_min, schedule.lambda_delta * delta)
         eps = jnp.maximum(schedule.eps_min, schedule.lambda_eps * eps)
         return (R, t, keep, delta, eps), (R, t, keep, ok, steps)
 
-    init = (R_start, t_start, kept_start.astype(X.dtype), schedule.delta0, schedule.eps0)
-    (R, t, keep, _, _), (Rs, ts, keeps, oks, steps) = jax.lax.scan(round_, init, length=config.t_max)
+    # The final round is polished to LM's tolerance: the optimum whose optimality condition
+    # the implicit adjoint differentiates.
+    carry = (R_start, t_start, kept_start.astype(X.dtype), schedule.delta0, schedule.eps0)
+    carry, early = jax.lax.scan(lambda c, _: round_(c, False), carry, length=config.t_max - 1)
+    (R, t, keep, _, _), last = round_(carry, True)
+    Rs, ts, keeps, oks, steps = (jnp.concatenate([a, b[None]]) for a, b in zip(early, last))
 
     q = rotmat_to_quat(R)
-    good = valid & _all_finite(q) & _all_finite(t)
-    kept = keep >= 0.5
-    std = pose_std(R, t, Problem(z, X, K, dist, kept.astype(X.dtype)))
+    good = solvable & _all_finite(q) & _all_finite(t)
+    kept = (keep >= 0.5) & good
+    final = Problem(z, X, K, dist, kept.astype(X.dtype))
+    r, _ = reprojection(R, t, final)
+    # Flags only: nothing is differentiated through the criteria (eigvalsh's derivative is
+    # not finite at repeated eigenvalues).
+    geometry = jax.lax.stop_gradient((transform(R, t, X), t, r, z, K))
+    usable = is_valid(*geometry, kept, config, jnp)
+    std = pose_std(R, t, final)
     return SALMPEResult(
         q=jnp.where(good, q, q_init),
         t=jnp.where(good, t, t_init),
-        inliers=kept & good,
-        converged=good & oks[-1],
+        inliers=kept,
+        valid=jax.lax.stop_gradient(good & usable),
+        lm_converged=good & oks[-1],
         num_steps=jnp.sum(steps),
         round_q=jnp.where(good, rotmat_to_quat(Rs), q_init),
         round_t=jnp.where(good, ts, t_init),
@@ -181,6 +207,8 @@ def salmpe_args(
     """The positional arguments of `salmpe_jit`. A camera whose distortion is concretely
     zero takes the distortion-free path (the polynomial and its Jacobian are a large part
     of an LM step); a traced one (e.g. differentiated) keeps it."""
+    if not any(isinstance(a, jax.core.Tracer) for a in (camera.K, camera.dist)):
+        camera.validate("salmpe: camera")  # e.g. a zero focal length, named as K
     dist = camera.dist
     if not isinstance(dist, jax.core.Tracer) and not np.any(np.asarray(dist) != 0):
         dist = None

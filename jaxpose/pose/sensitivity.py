@@ -61,12 +61,15 @@ def landmark_influence(
     """Per image and landmark, how far the refined pose moves per pixel of that landmark:
     ``rotation`` = ||d angle / d z_i|| (rad/px, the Frobenius norm of 2 (I - q q^T) dq/dz_i,
     the rotation angle's rate), ``translation`` = ||dt/dz_i|| / ||t|| (1/px, S_T's rate);
-    both in the units of the score. Also the refined ``q``, ``t``, ``inliers``, ``converged``.
-    An outlier has influence 0 (it is masked out of the final round)."""
+    both in the units of the score. Also the refined ``q``, ``t``, ``inliers``, ``valid``,
+    ``lm_converged``: the influences are the implicit adjoint's, exact only where
+    lm_converged (average over those). An outlier has influence 0 (it is masked out of the
+    final round)."""
     dtype = jnp.dtype(config.dtype)
     B, N, _ = np.shape(points2d)
     arrays = [np.asarray(a, dtype) for a in (points2d, q0, t0, confidence)]
-    out = {k: [] for k in ("rotation", "translation", "q", "t", "inliers", "converged")}
+    fields = ("q", "t", "inliers", "valid", "lm_converged")
+    out = {k: [] for k in ("rotation", "translation") + fields}
     for idx, real in chunks(B, chunk):
         z, q_init, t_init, conf = (a[idx] for a in arrays)
         args = salmpe_args(z, np.asarray(points3d, dtype), camera, q_init, t_init, conf, config=config)
@@ -83,6 +86,6 @@ def landmark_influence(
         per_t = np.where(norm_t > 0, 1 / np.where(norm_t > 0, norm_t, 1.0), 0.0)
         out["rotation"].append(np.sqrt(np.sum(d_angle**2, axis=(1, 3)))[:real])
         out["translation"].append((np.sqrt(np.sum(Jt**2, axis=(1, 3))) * per_t)[:real])
-        for k in ("q", "t", "inliers", "converged"):
+        for k in fields:
             out[k].append(getattr(res, k)[:real])
     return {k: np.concatenate(v) for k, v in out.items()}

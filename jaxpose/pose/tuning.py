@@ -3,9 +3,12 @@
 The parameters are delta0, eps0, lambda_delta and lambda_eps (delta_min and eps_min stay
 the config's), optimised as log delta0, log eps0 and logit lambda so that every step stays
 in the valid range. The mean S is differentiated through the unrolled refinement (every LM
-step of every round: with ``max_lm_steps`` bounded the rounds do not converge, so the
-implicit adjoint's premise does not hold) with the smooth outlier mask
-(``mask_softness_px``): with the hard mask S is piecewise constant in eps0 and lambda_eps.
+step of every round) with the smooth outlier mask (``mask_softness_px``): with the hard mask
+S is piecewise constant in eps0 and lambda_eps, and with the smooth one the final round's
+weights depend on the earlier rounds' poses, which (bounded by ``max_lm_steps``) are not at
+an optimum, so the implicit adjoint's premise holds only for the final round. Unrolled, the
+gradient is exact whether or not a round converged, so every image counts (none is skipped
+for ``lm_converged``: that would change the objective, the mean S over the images).
 """
 
 from __future__ import annotations

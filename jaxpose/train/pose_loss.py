@@ -70,14 +70,17 @@ def pose_loss_and_grad(
     config: RefineConfig,
 ) -> tuple[float, np.ndarray]:
     """(mean S of the poses SA-LMPE refines from the fixed (q0, t0), its gradient with respect
-    to ``points2d``). Computed in ``config.dtype`` (inputs are cast first, so that float32
-    landmarks from the net reuse the float64 compilation)."""
+    to ``points2d``). Images whose final round did not converge (``lm_converged`` False: the
+    implicit adjoint's gradient would be wrong) get weight 0 in both. Computed in
+    ``config.dtype`` (inputs are cast first, so that float32 landmarks from the net reuse the
+    float64 compilation)."""
     dtype = jnp.dtype(config.dtype)
     z, conf, q0, t0, q_gt, t_gt, weight, X = (
         np.asarray(a, dtype) for a in (points2d, confidence, q0, t0, q_gt, t_gt, weight, points3d)
     )
     args = salmpe_args(z, X, camera, q0, t0, conf, config=config)
     res = salmpe_jit(*args, config=config)
+    weight = weight * np.asarray(res.lm_converged, dtype)
     loss, (ct_q, ct_t) = _score_and_cotangent(res.q, res.t, q_gt, t_gt, weight)
     grad = np.asarray(salmpe_vjp(*args, ct_q, ct_t, config=config))
     return float(loss), grad
