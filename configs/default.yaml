@@ -139,7 +139,14 @@ pose:
   huber_scale: delta
   confidence_weighting: false
   max_lm_steps: 3
+  final_lm_steps: 30
   rtol: 1.0e-08
   atol: 1.0e-08
   dtype: float64
   adjoint: implicit
+  valid_min_points: 6
+  valid_min_spread_px: 1.0
+  valid_min_depth_m: 0.5
+  valid_max_depth_m: 500.0
+  valid_max_condition: 100000000.0
+  valid_max_rms_px: 10.0

@@ -49,12 +49,33 @@ class RefineConfig:
     # (Tolerances much below 1e-8 are not met: at the minimum, float64 noise in the loss makes
     # LM reject its steps until max_lm_steps.)
     max_lm_steps: int = 3
+    # The final round's own bound: it runs until LM's tolerance is met (the implicit adjoint
+    # differentiates its optimality condition, which holds only at its optimum), at most this
+    # many steps. Sized from measurements (bench_refine --final-sweep); see README.
+    final_lm_steps: int = 30
     rtol: float = 1e-8
     atol: float = 1e-8
     dtype: Literal["float64", "float32"] = "float64"
     # "implicit": optimistix ImplicitAdjoint (differentiate the optimality condition of
     # the final round); "unrolled": RecursiveCheckpointAdjoint through every LM step.
     adjoint: Literal["implicit", "unrolled"] = "implicit"
+    # Validity of a pose (SALMPEResult.valid; the same criteria, jaxpose.pose.validity, serve
+    # RANSAC's poses on the NumPy side). A pose is usable iff it is finite and, over the
+    # landmarks it keeps: at least valid_min_points of them (6: a mixed-up set rarely has 6
+    # mutually consistent points, 4 would leave 2 redundant coordinates); spread out in the
+    # image, the RMS distance from their centroid along the thinnest direction at least
+    # valid_min_spread_px (not coincident or collinear); every one at a depth within
+    # [valid_min_depth_m, valid_max_depth_m] (SPEED's range is ~3-50 m: widen it for other
+    # data); the Jacobi-scaled Gauss-Newton matrix J^T J of the pose's 6 parameters with a
+    # condition number at most valid_max_condition; the RMS of their reprojection errors at
+    # most valid_max_rms_px. (Condition numbers on bench_refine's fold, 4-25 m, at the true
+    # poses: median 54, max 575; coincident or collinear points: ~1e16.)
+    valid_min_points: int = 6
+    valid_min_spread_px: float = 1.0
+    valid_min_depth_m: float = 0.5
+    valid_max_depth_m: float = 500.0
+    valid_max_condition: float = 1e8
+    valid_max_rms_px: float = 10.0
 
     def __post_init__(self):
         choices = {
@@ -65,16 +86,25 @@ class RefineConfig:
         for key, allowed in choices.items():
             if getattr(self, key) not in allowed:
                 raise JaxposeInputError(f"pose.{key} must be one of {allowed}, got {getattr(self, key)!r}")
-        positive = ("delta0", "eps0", "delta_min", "eps_min", "ransac_reproj_px", "rtol", "atol")
+        positive = ("delta0", "eps0", "delta_min", "eps_min", "ransac_reproj_px", "rtol", "atol",
+                    "valid_min_depth_m", "valid_max_condition", "valid_max_rms_px")
         for key in positive:
             if not getattr(self, key) > 0:
                 raise JaxposeInputError(f"pose.{key} must be > 0, got {getattr(self, key)!r}")
-        if not self.mask_softness_px >= 0:
-            raise JaxposeInputError(f"pose.mask_softness_px must be >= 0, got {self.mask_softness_px!r}")
+        for key in ("mask_softness_px", "valid_min_spread_px"):
+            if not getattr(self, key) >= 0:
+                raise JaxposeInputError(f"pose.{key} must be >= 0, got {getattr(self, key)!r}")
+        if not self.valid_max_depth_m > self.valid_min_depth_m:
+            raise JaxposeInputError(
+                f"pose.valid_max_depth_m ({self.valid_max_depth_m!r}) must exceed pose.valid_min_depth_m "
+                f"({self.valid_min_depth_m!r})"
+            )
+        if not self.valid_min_points >= 4:
+            raise JaxposeInputError(f"pose.valid_min_points must be >= 4 (a pose needs 4 points), got {self.valid_min_points!r}")
         for key in ("lambda_delta", "lambda_eps"):
             if not 0 < getattr(self, key) <= 1:
                 raise JaxposeInputError(f"pose.{key} must be in (0, 1], got {getattr(self, key)!r}")
-        for key in ("t_max", "max_lm_steps", "ransac_iterations"):
+        for key in ("t_max", "max_lm_steps", "final_lm_steps", "ransac_iterations"):
             if not getattr(self, key) >= 1:
                 raise JaxposeInputError(f"pose.{key} must be >= 1, got {getattr(self, key)!r}")
 
