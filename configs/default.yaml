@@ -126,6 +126,9 @@ pose:
   ransac_reproj_px: 3.0
   ransac_iterations: 1000
   ransac_confidence: 0.999
+  ransac_seed: 0
+  ransac_depth_range_m: [0.5, 500.0]
+  ransac_depth_slack: 1.5
   delta0: 5.0
   eps0: 50.0
   delta_min: 1.0

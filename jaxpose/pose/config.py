@@ -19,7 +19,20 @@ class RefineConfig:
     conf_threshold: float = 0.23
     ransac_reproj_px: float = 3.0
     ransac_iterations: int = 1000
+    # Hypotheses are drawn from all minimal sets (3 landmarks, one candidate each) in an
+    # order fixed by this seed (a numpy Generator; reruns and batch order do not change a
+    # pose), at most ransac_iterations of them; sampling stops once an all-inlier set has
+    # been drawn with probability ransac_confidence.
     ransac_confidence: float = 0.999
+    ransac_seed: int = 0
+    # Distance prior: a hypothesis whose body origin's depth t_z (metres) lies outside this
+    # range is discarded before scoring (None: no absolute range). A per-image range
+    # (ransac_pnp's depth_range, e.g. depth_prior.box_depth_range from the detector's box)
+    # narrows it. SPEED's range is ~3-50 m, SPEED+'s ~2-10 m.
+    ransac_depth_range_m: tuple[float, float] | None = (0.5, 500.0)
+    # box_depth_range's factor on its bounds (min / slack, max * slack) for the detector's
+    # box error (and the first-order treatment of perspective).
+    ransac_depth_slack: float = 1.5
     # Algorithm 1 schedule.
     delta0: float = 5.0
     eps0: float = 50.0
@@ -101,6 +114,14 @@ class RefineConfig:
             )
         if not self.valid_min_points >= 4:
             raise JaxposeInputError(f"pose.valid_min_points must be >= 4 (a pose needs 4 points), got {self.valid_min_points!r}")
+        if not self.ransac_depth_slack >= 1:
+            raise JaxposeInputError(f"pose.ransac_depth_slack must be >= 1, got {self.ransac_depth_slack!r}")
+        if not 0 < self.ransac_confidence < 1:
+            raise JaxposeInputError(f"pose.ransac_confidence must be in (0, 1), got {self.ransac_confidence!r}")
+        if self.ransac_depth_range_m is not None and not 0 <= self.ransac_depth_range_m[0] < self.ransac_depth_range_m[1]:
+            raise JaxposeInputError(
+                f"pose.ransac_depth_range_m must be (min, max) with 0 <= min < max, got {self.ransac_depth_range_m!r}"
+            )
         for key in ("lambda_delta", "lambda_eps"):
             if not 0 < getattr(self, key) <= 1:
                 raise JaxposeInputError(f"pose.{key} must be in (0, 1], got {getattr(self, key)!r}")
