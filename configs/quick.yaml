@@ -1,14 +1,17 @@
-# CPU default on the synthetic set (480x300, scale 0.25 when generated): one fold of the
-# detector and the landmark net on 2 cores (target 15 minutes; what it reaches: README, "Results as
+# CPU default on the synthetic set (960x600, scale 0.5 when generated): one fold of the
+# detector and the landmark net on 2 cores (target 20 minutes; what it reaches: README, "Results as
 # they stand"). Measurements quoted below are recorded in docs/results.md, in the section named.
 data:
-  root: data/synthetic
+  # Half SPEED's resolution: a satellite at 40 m spans ~50 px instead of ~25, so the landmark
+  # net's 128-px crops hold twice the detail for the same training cost (the generator and the
+  # loader still keep up: docs/results.md, "2026-12-16: resolution, detector, RANSAC").
+  root: data/synthetic_960x600
   scale: 1.0
   n_folds: 6
 synthetic:
   n: 1200
   seed: 0
-  scale: 0.25
+  scale: 0.5
 landmarks:
   margin: 0.1
 model:
@@ -57,6 +60,10 @@ heatmaps:
   # width-8 detector's boxes: 20.7 / 16.8 / 16.3 px). (docs/results.md: "27-epoch landmark
   # probes"; "first probes of the quick config")
   recrop: 2
+  # Three points per landmark for RANSAC (the decoder's, then lesser peaks of >= 0.1 of the top):
+  # fold 1, mean S after SA-LMPE 0.711 with one, 0.667 with three, 0.656 with five (confidence
+  # weights on). (docs/results.md: "2026-12-16: resolution, detector, RANSAC")
+  candidates: 3
 train:
   seed: 0
   fold: 1
@@ -89,12 +96,17 @@ detector:
     stage_blocks: [1, 1, 1]
     head: quarter
     init: he
-  input_size: 128
+  # The 960x600 frame at its own aspect (no letterbox padding), at 0.27x, with the centre map as
+  # a spatial-softmax distribution (one centre per image) and the size term at weight 1 (the KL
+  # is of order one, unlike the per-pixel MSE the earlier weights were tuned against). Fold 1,
+  # 16 epochs: mean / median IoU 0.672 / 0.738, 12.5% of images under 0.5 (MSE, 128x128 on the
+  # 480x300 set: 0.626 / 0.695). (docs/results.md: "2026-12-16: resolution, detector, RANSAC";
+  # earlier weights: "Detector probes")
+  input_size: 256
+  input_height: 160
+  loss: softmax_kl
   sigma: 2.0
-  # Box-size term weight. 10 epochs, fold 1, mean / median IoU: 0.384 / 0.401 at 0.1,
-  # 0.531 / 0.591 at 0.02, 0.578 / 0.669 at 0.005, 0.561 / 0.610 at 0.002.
-  # (docs/results.md: "Detector probes")
-  size_weight: 0.005
+  size_weight: 1.0
   radius: 6
   train:
     seed: 0
@@ -111,3 +123,8 @@ detector:
     log_every: 20
     augment:
       rotation_prob: 0.3
+pose:
+  # Each point's loss weighted by its heatmap confidence: fold 1, median S 0.077 -> 0.061 and
+  # median E_R 3.7 -> 2.9 deg (mean 0.688 -> 0.667). (docs/results.md: "2026-12-16: resolution,
+  # detector, RANSAC"; the same held on runs/quick_up1: "Pose ablations")
+  confidence_weighting: true

@@ -43,9 +43,10 @@ from jaxpose.data.synthetic import write_dataset
 from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry import project
 from jaxpose.io import atomic_write, atomic_write_json, atomic_write_text
-from jaxpose.landmarks import read_annotations, read_landmarks
+from jaxpose.landmarks import landmark_boxes, read_annotations, read_landmarks
 from jaxpose.metrics import iou_report, pose_report
 from jaxpose.pose import ransac_pnp, salmpe
+from jaxpose.pose.depth_prior import box_depth_range
 from jaxpose.report import figures, tables
 from jaxpose.stages import StageRunner
 from jaxpose.train.checkpoint import config_differences
@@ -87,12 +88,12 @@ def check_config(cfg: Config, fold: int) -> None:
 # --- stages -------------------------------------------------------------------------------
 
 
-def stage_data(cfg: Config) -> dict:
+def stage_data(cfg: Config, progress: bool) -> dict:
     root = Path(cfg.data.root)
     if root.exists():
         return {"generated": False, "root": str(root)}
     s = cfg.synthetic
-    summary = write_dataset(root, n=s.n, seed=s.seed, scale=s.scale)
+    summary = write_dataset(root, n=s.n, seed=s.seed, scale=s.scale, progress=progress)
     return {"generated": True, **summary}
 
 
@@ -140,10 +141,14 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
                   resume=True, progress=progress)
     boxes = np.array(truth.boxes, copy=True)
     boxes[held] = np.where(box_valid[:, None], held_boxes, truth.boxes[held])
-    uv, conf, valid = predict_landmarks(ds, points, cfg, truth, state.variables, held, boxes)
+    candidates = cfg.heatmaps.candidates > 1
+    uv, conf, valid = predict_landmarks(ds, points, cfg, truth, state.variables, held, boxes, candidates=candidates)
     valid &= box_valid
-    atomic_write(run_dir / "landmarks_pred.npz", lambda p: np.savez(p, uv=uv, confidence=conf, valid=valid))
-    return {**_landmark_error(truth, held, uv, valid), "skipped_images": int((~valid).sum())}
+    # uv / confidence: the decoder's point per landmark; with candidates, all of them too.
+    arrays = {"uv": uv[:, :, 0], "confidence": conf[:, :, 0], "candidates_uv": uv, "candidates_confidence": conf} \
+        if candidates else {"uv": uv, "confidence": conf}
+    atomic_write(run_dir / "landmarks_pred.npz", lambda p: np.savez(p, valid=valid, **arrays))
+    return {**_landmark_error(truth, held, arrays["uv"], valid), "skipped_images": int((~valid).sum())}
 
 
 def _landmark_error(truth: Truth, held: np.ndarray, uv: np.ndarray, valid: np.ndarray) -> dict:
@@ -153,18 +158,29 @@ def _landmark_error(truth: Truth, held: np.ndarray, uv: np.ndarray, valid: np.nd
 
 
 def stage_init(cfg, ds, points, run_dir: Path) -> dict:
+    """RANSAC on the landmarks (or their candidates), within the depth range that the
+    detector's box implies for the landmark model."""
     with np.load(run_dir / "landmarks_pred.npz") as f:
-        uv, conf = f["uv"], f["confidence"]
-    init = ransac_pnp(uv, points, ds.camera.K, ds.camera.dist, conf, cfg.pose)
-    atomic_write(run_dir / "init.npz", lambda p: np.savez(p, q=init.q, t=init.t, success=init.success, stage=init.stage))
-    return {"success_rate": float(init.success.mean())}
+        key = "candidates_" if "candidates_uv" in f else ""
+        uv, conf = f[key + "uv"], f[key + "confidence"]
+    with np.load(run_dir / "boxes.npz") as f:
+        boxes = f["boxes"]
+    cam = ds.camera
+    depth = box_depth_range(boxes, points, cam.K, cfg.landmarks.margin, cfg.pose.ransac_depth_slack,
+                            image_size=(cam.width, cam.height))
+    init = ransac_pnp(uv, points, cam.K, cam.dist, conf, cfg.pose, depth_range=depth)
+    chosen_conf = np.take_along_axis(conf, init.choice[..., None], axis=-1)[..., 0] if key else conf
+    atomic_write(run_dir / "init.npz", lambda p: np.savez(
+        p, q=init.q, t=init.t, valid=init.valid, stage=init.stage, inliers=init.inliers, choice=init.choice,
+        points2d=init.points2d, confidence=chosen_conf, depth_range=depth,
+    ))
+    return {"valid_rate": float(init.valid.mean())}
 
 
 def stage_refine(cfg, ds, points, run_dir: Path) -> dict:
-    with np.load(run_dir / "landmarks_pred.npz") as f:
-        uv, conf = f["uv"], f["confidence"]
+    # The landmarks RANSAC chose (one candidate each), from their initial pose.
     with np.load(run_dir / "init.npz") as f:
-        q0, t0 = f["q"], f["t"]
+        q0, t0, uv, conf = f["q"], f["t"], f["points2d"], f["confidence"]
     args = (jnp.asarray(uv), jnp.asarray(points), ds.camera, jnp.asarray(q0), jnp.asarray(t0), jnp.asarray(conf))
     t_start = time.perf_counter()
     res = jax.block_until_ready(salmpe(*args, config=cfg.pose))
@@ -180,7 +196,7 @@ def _reprojection_errors(uv, points, q, t, camera) -> np.ndarray:
     return np.linalg.norm(uv - np.asarray(project(jnp.asarray(q), jnp.asarray(t), X, camera)), axis=-1)
 
 
-def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds) -> dict:
+def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, margin: float) -> dict:
     """metrics.json of a fold, and the per-image arrays behind it (for aggregation)."""
     box = np.load(run_dir / "boxes.npz")
     lmp = np.load(run_dir / "landmarks_pred.npz")
@@ -193,14 +209,19 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds) -
         "n_images": int(valid.sum()),
         "skipped_images": int((~valid).sum()),
         "detection": iou_report(truth.boxes[held][valid], box["boxes"][valid]),
+        # The second stage's box: the ground truth's box rule on the last pass's landmarks
+        # (heatmaps.recrop passes, each cropped on the previous one's box).
+        "detection_refined": iou_report(truth.boxes[held][valid], np.asarray(landmark_boxes(jnp.asarray(lmp["uv"]), ds.camera, margin))[valid]),
         "landmarks": _landmark_error(truth, held, lmp["uv"], valid),
+        # The points SA-LMPE refines: one candidate per landmark, chosen by RANSAC.
+        "landmarks_chosen": _landmark_error(truth, held, init["points2d"], valid),
         "init": pose_report(q_gt, t_gt, init["q"][valid], init["t"][valid]),
         "refined": pose_report(q_gt, t_gt, ref["q"][valid], ref["t"][valid]),
-        "outliers_per_image": outliers_per_image(lmp["uv"], ref["inliers"], valid),
+        "outliers_per_image": outliers_per_image(init["points2d"], ref["inliers"], valid),
         # Invalid poses are scored as they are (the challenge scores every image): counted here.
         "invalid_poses": int((~ref["valid"][valid]).sum()),
         "lm_converged_rate": float(ref["lm_converged"][valid].mean()),
-        "init_success_rate": float(init["success"][valid].mean()),
+        "init_valid_rate": float(init["valid"][valid].mean()),
     }
 
 
@@ -209,8 +230,8 @@ def outliers_per_image(uv: np.ndarray, inliers: np.ndarray, valid: np.ndarray) -
     return float((np.all(np.isfinite(uv), -1) & ~np.asarray(inliers))[valid].sum(1).mean())
 
 
-def stage_score(fold, run_dir, truth, held, ds) -> dict:
-    metrics = fold_metrics(fold, run_dir, truth, held, ds)
+def stage_score(fold, run_dir, truth, held, ds, margin: float) -> dict:
+    metrics = fold_metrics(fold, run_dir, truth, held, ds, margin)
     atomic_write_json(run_dir / "metrics_scores.json", metrics)
     return {"S_init": metrics["init"]["S"], "S": metrics["refined"]["S"]}
 
@@ -233,8 +254,8 @@ def stage_report(run_dir, truth, held, ds, points, rng_seed: int = 0) -> dict:
     figures.write_png(fig_dir / "poses.png", figures.montage(pose_tiles))
     figures.error_histograms(
         {
-            "RANSAC init": _reprojection_errors(lmp["uv"][valid], points, init["q"][valid], init["t"][valid], ds.camera),
-            "SA-LMPE": _reprojection_errors(lmp["uv"][valid], points, ref["q"][valid], ref["t"][valid], ds.camera),
+            "RANSAC init": _reprojection_errors(init["points2d"][valid], points, init["q"][valid], init["t"][valid], ds.camera),
+            "SA-LMPE": _reprojection_errors(init["points2d"][valid], points, ref["q"][valid], ref["t"][valid], ds.camera),
         },
         fig_dir / "reprojection_errors.png",
     )
@@ -281,7 +302,7 @@ def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True) -> di
     run_dir.mkdir(parents=True, exist_ok=True)
     _check_run_config(cfg, run_dir)
     runner = StageRunner(run_dir, STAGES)
-    runner.run("data", lambda: stage_data(cfg))
+    runner.run("data", lambda: stage_data(cfg, progress))
     ds = open_split(cfg.data.root, train_split(cfg.data.root), scale=cfg.data.scale, skip_bad=cfg.data.skip_bad)
     train_idx, held = fold_indices(len(ds), fold, cfg.data.n_folds)
     runner.run("landmarks", lambda: stage_landmarks(cfg, run_dir))
@@ -292,7 +313,7 @@ def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True) -> di
     runner.run("landmark_net", lambda: stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir, progress))
     runner.run("init", lambda: stage_init(cfg, ds, points, run_dir))
     runner.run("refine", lambda: stage_refine(cfg, ds, points, run_dir))
-    runner.run("score", lambda: stage_score(fold, run_dir, truth, held, ds))
+    runner.run("score", lambda: stage_score(fold, run_dir, truth, held, ds, cfg.landmarks.margin))
     metrics = runner.run("report", lambda: stage_report(run_dir, truth, held, ds, points))
     metrics["timings_s"] = runner.timings()
     write_report(run_dir, metrics, f"jaxpose cross-validation, fold {fold}")
@@ -329,7 +350,7 @@ def run_all(cfg: Config, run_dir: Path, progress: bool = True) -> dict:
         **{
             sec: {k: (pooled(sec, k).tolist() if isinstance(per_fold[0][sec][k], list) else float(pooled(sec, k)))
                   for k, v in per_fold[0][sec].items() if isinstance(v, (int, float, list))}
-            for sec in ("detection", "landmarks", "init", "refined")
+            for sec in ("detection", "detection_refined", "landmarks", "landmarks_chosen", "init", "refined")
         },
         "outliers_per_image": float((n * [m["outliers_per_image"] for m in per_fold]).sum() / n.sum()),
         "invalid_poses": int(sum(m["invalid_poses"] for m in per_fold)),

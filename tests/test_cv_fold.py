@@ -20,9 +20,9 @@ def tiny_args(tmp_path, root):
                 f"data: {{root: {root}, n_folds: 6}}",
                 "synthetic: {n: 40, seed: 2, scale: 0.1}",
                 f"model: {TINY_NET}",
-                "heatmaps: {input_size: 64}",
+                "heatmaps: {input_size: 64, candidates: 2}",
                 f"train: {TINY_TRAIN}",
-                f"detector: {{input_size: 64, model: {TINY_NET}, train: {TINY_TRAIN}}}",
+                f"detector: {{input_size: 64, input_height: 32, loss: softmax_kl, model: {TINY_NET}, train: {TINY_TRAIN}}}",
                 "pose: {max_lm_steps: 3}",
             ]
         )

@@ -22,4 +22,5 @@ def box_iou(a: Float[Array, "*b 4"], b: Float[Array, "*b 4"]) -> Float[Array, "*
 
 def iou_report(boxes_gt, boxes) -> dict:
     iou = np.asarray(box_iou(jnp.asarray(boxes_gt), jnp.asarray(boxes)))
-    return {"iou_mean": float(np.mean(iou)), "iou_median": float(np.median(iou))}
+    # A box under IoU 0.5 misses the satellite for the crop that follows it.
+    return {"iou_mean": float(np.mean(iou)), "iou_median": float(np.median(iou)), "iou_below_half": float(np.mean(iou < 0.5))}

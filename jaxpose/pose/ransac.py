@@ -35,7 +35,7 @@ import numpy as np
 from jaxtyping import Bool, Float, Int
 
 from jaxpose.errors import JaxposeInputError
-from jaxpose.pose import validity
+from jaxpose.pose.validity import validity_checks
 from jaxpose.pose.config import RefineConfig
 from jaxpose.pose.p3p import p3p
 
@@ -294,7 +294,7 @@ def _judge(rvec, tvec, X, zc, usable, K, depth_range, config: RefineConfig, kept
     with np.errstate(all="ignore"):
         P = X @ R.T + t
         res = z - np.stack([K[0, 0] * P[:, 0] / P[:, 2] + K[0, 1] * P[:, 1] / P[:, 2] + K[0, 2], K[1, 1] * P[:, 1] / P[:, 2] + K[1, 2]], -1)
-        checks = validity.validity_checks(P, t, res, z, K, kept, config)
+        checks = validity_checks(P, t, res, z, K, kept, config)
     checks["range"] = bool(depth_range[0] <= t[2] <= depth_range[1])
     if fitted_to_all:
         # A least-squares pose of all points: usable only if as many of them agree with it

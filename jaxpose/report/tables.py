@@ -30,9 +30,12 @@ def table1(metrics: dict) -> str:
     """Markdown: the paper's Table 1 rows for this fold (RANSAC init and SA-LMPE) and the
     paper's CV numbers on real SPEED."""
     det, init, ref = metrics["detection"], metrics["init"], metrics["refined"]
+    # The detector's box, then (where measured) the box of the re-cropped landmarks.
+    box = metrics.get("detection_refined", det)
     rows = [
-        ("Mean IoU", det["iou_mean"], det["iou_mean"], PAPER_CV["iou_mean"]),
-        ("Median IoU", det["iou_median"], det["iou_median"], PAPER_CV["iou_median"]),
+        ("Mean IoU (detector / re-cropped landmarks)", det["iou_mean"], box["iou_mean"], PAPER_CV["iou_mean"]),
+        ("Median IoU (detector / re-cropped landmarks)", det["iou_median"], box["iou_median"], PAPER_CV["iou_median"]),
+        ("Images with IoU < 0.5 (detector / landmarks)", det.get("iou_below_half"), box.get("iou_below_half"), None),
         ("Mean E_R (deg)", init["E_R_deg_mean"], ref["E_R_deg_mean"], PAPER_CV["E_R_deg_mean"]),
         ("Median E_R (deg)", init["E_R_deg_median"], ref["E_R_deg_median"], PAPER_CV["E_R_deg_median"]),
         ("Mean E_T (m)", init["E_T_m_mean"], ref["E_T_m_mean"], PAPER_CV["E_T_m_mean"]),
@@ -57,7 +60,11 @@ def table1(metrics: dict) -> str:
 
 def landmark_line(metrics: dict) -> str:
     lm = metrics["landmarks"]
-    return f"Landmark error on the held-out fold: mean {lm['err_px_mean']:.2f} px, median {lm['err_px_median']:.2f} px."
+    line = f"Landmark error on the held-out fold: mean {lm['err_px_mean']:.2f} px, median {lm['err_px_median']:.2f} px"
+    chosen = metrics.get("landmarks_chosen")
+    if chosen and chosen != lm:
+        line += f"; of the candidates RANSAC chose: mean {chosen['err_px_mean']:.2f} px, median {chosen['err_px_median']:.2f} px"
+    return line + "."
 
 
 def timings_table(timings: dict[str, float]) -> str:

@@ -136,4 +136,6 @@ class DetectorConfig:
 
 
 # Changing these between a run and its resume does not change the trained weights.
-RUNTIME_FIELDS = ("checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop")
+RUNTIME_FIELDS = (
+    "checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop", "candidates", "candidate_min_ratio",
+)
