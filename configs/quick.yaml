@@ -4,7 +4,7 @@
 data:
   # Half SPEED's resolution: a satellite at 40 m spans ~50 px instead of ~25, so the landmark
   # net's 128-px crops hold twice the detail for the same training cost (the generator and the
-  # loader still keep up: docs/results.md, "2026-12-16: resolution, detector, RANSAC").
+  # loader still keep up: docs/results.md, "2026-12-16 15:25 — resolution, detector, RANSAC").
   root: data/synthetic_960x600
   scale: 1.0
   n_folds: 6
@@ -62,7 +62,7 @@ heatmaps:
   recrop: 2
   # Three points per landmark for RANSAC (the decoder's, then lesser peaks of >= 0.1 of the top):
   # fold 1, mean S after SA-LMPE 0.711 with one, 0.667 with three, 0.656 with five (confidence
-  # weights on). (docs/results.md: "2026-12-16: resolution, detector, RANSAC")
+  # weights on). (docs/results.md: "2026-12-16 15:25 — resolution, detector, RANSAC")
   candidates: 3
 train:
   seed: 0
@@ -100,7 +100,7 @@ detector:
   # a spatial-softmax distribution (one centre per image) and the size term at weight 1 (the KL
   # is of order one, unlike the per-pixel MSE the earlier weights were tuned against). Fold 1,
   # 16 epochs: mean / median IoU 0.672 / 0.738, 12.5% of images under 0.5 (MSE, 128x128 on the
-  # 480x300 set: 0.626 / 0.695). (docs/results.md: "2026-12-16: resolution, detector, RANSAC";
+  # 480x300 set: 0.626 / 0.695). (docs/results.md: "2026-12-16 15:25 — resolution, detector, RANSAC";
   # earlier weights: "Detector probes")
   input_size: 256
   input_height: 160
@@ -125,6 +125,6 @@ detector:
       rotation_prob: 0.3
 pose:
   # Each point's loss weighted by its heatmap confidence: fold 1, median S 0.077 -> 0.061 and
-  # median E_R 3.7 -> 2.9 deg (mean 0.688 -> 0.667). (docs/results.md: "2026-12-16: resolution,
+  # median E_R 3.7 -> 2.9 deg (mean 0.688 -> 0.667). (docs/results.md: "2026-12-16 15:25 — resolution,
   # detector, RANSAC"; the same held on runs/quick_up1: "Pose ablations")
   confidence_weighting: true
