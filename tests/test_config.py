@@ -17,6 +17,14 @@ def test_default_yaml_spells_out_the_defaults():
     assert yaml.safe_load(path.read_text()) == json.loads(json.dumps(config_to_dict(Config())))
 
 
+@pytest.mark.parametrize("name", sorted(p.name for p in (Path(__file__).parents[1] / "configs").glob("*.yaml")))
+def test_shipped_configs_load(name):
+    # Every key of every shipped config is a field (a typo is an error naming it); only
+    # default.yaml is all defaults.
+    cfg = load_config(Path(__file__).parents[1] / "configs" / name)
+    assert (cfg == Config()) == (name == "default.yaml")
+
+
 def test_file_then_overrides(tmp_path):
     (tmp_path / "c.yaml").write_text("data:\n  root: /x/speed\nlandmarks:\n  margin: 0.2\n")
     cfg = load_config(tmp_path / "c.yaml", ["landmarks.margin=0.05", "data.skip_bad=true"])
