@@ -8,7 +8,7 @@ synthetic:
   n: 60
   seed: 0
   scale: 0.1
-model:
+model: &net
   width: 8
   stem_channels: 16
   stage1_planes: 8
@@ -18,23 +18,12 @@ model:
   head: quarter
 heatmaps:
   input_size: 64
-train:
+train: &train
   epochs: 1
   batch_size: 4
   lr_step_epochs: []
   checkpoint_every: 100
 detector:
   input_size: 64
-  model:
-    width: 8
-    stem_channels: 16
-    stage1_planes: 8
-    stage1_blocks: 1
-    stage_modules: [1, 1]
-    stage_blocks: [1, 1]
-    head: quarter
-  train:
-    epochs: 1
-    batch_size: 4
-    lr_step_epochs: []
-    checkpoint_every: 100
+  model: *net  # the same tiny net
+  train: *train
