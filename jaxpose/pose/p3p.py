@@ -5,8 +5,8 @@ and u = s_2 / s_1, v = s_3 / s_1, the law of cosines on the three sides of the l
 triangle gives a quartic in v (coefficients as in Haralick et al., "Review and analysis of
 solutions of the three point perspective pose estimation problem", IJCV 1994). It is solved
 in closed form (Ferrari, in complex arithmetic so that no case analysis is needed, then
-Newton-polished on the real line), which vectorises over any number of hypotheses; a batched
-companion-matrix eigensolver costs ~9 us per 4 x 4 matrix here, 50x more. Each real root
+Newton-polished on the real line), which vectorises over any number of hypotheses (numpy's batched
+companion-matrix eigenvalues took 2.4x as long on 20000 quartics, in the same run). Each real root
 gives s_1, u and the camera-frame triangle; the pose is the rigid map of the body triangle
 onto it (orthonormal frames built on both triangles).
 """

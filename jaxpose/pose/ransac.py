@@ -8,7 +8,9 @@ the others are scored by MSAC (truncated quadratic at ransac_reproj_px, each lan
 counting its best candidate). The hypotheses are all minimal sets in an order fixed by
 ``config.ransac_seed`` (sets of more candidates 0 first), at most ``ransac_iterations``,
 drawn in rounds until an all-inlier set has been drawn with probability
-``ransac_confidence`` (as if drawn uniformly) or every usable landmark is an inlier. The best pose is refined on its
+``ransac_confidence`` (as if drawn uniformly; among the sets of candidates 0 while those
+are drawn, so that more candidates cost more only where the decoder's points do not
+suffice) or every usable landmark is an inlier. The best pose is refined on its
 inliers (OpenCV's iterative PnP from it) and re-checked. Stages, as the authors: RANSAC over
 the confident candidates (confidence > conf_threshold), else over all finite ones, else
 EPnP over all finite landmarks (candidate 0).
@@ -176,17 +178,23 @@ def _bearings(z: np.ndarray, K: np.ndarray) -> np.ndarray:
     return ray / np.linalg.norm(ray, axis=-1, keepdims=True)
 
 
+def _project(R, t, X, K) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame points (..., N, 3) and ideal pixels (..., N, 2) of body points X (N, 3)
+    under poses R (..., 3, 3), t (..., 3)."""
+    P = np.swapaxes(np.matmul(R, X.T), -1, -2) + t[..., None, :]
+    with np.errstate(all="ignore"):
+        x, y = P[..., 0] / P[..., 2], P[..., 1] / P[..., 2]
+        uv = np.stack([K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]], -1)
+    return P, uv
+
+
 def _residuals_sq(R, t, X, zc, usable, K) -> np.ndarray:
     """Squared reprojection errors (..., N, C) of every candidate under poses R (..., 3, 3),
     t (..., 3); inf for unusable candidates and points behind the camera. zc (..., N, C, 2)."""
-    P = np.matmul(R, X.T) + t[..., :, None]  # (..., 3, N)
+    P, uv = _project(R, t, X, K)
     with np.errstate(all="ignore"):
-        depth = P[..., 2, :]
-        x, y = P[..., 0, :] / depth, P[..., 1, :] / depth
-        u = K[0, 0] * x + K[0, 1] * y + K[0, 2]
-        v = K[1, 1] * y + K[1, 2]
-        e2 = (u[..., None] - zc[..., 0]) ** 2 + (v[..., None] - zc[..., 1]) ** 2
-    ok = usable & (depth > 0)[..., None] & np.isfinite(e2)
+        e2 = np.sum((uv[..., None, :] - zc) ** 2, -1)
+    ok = usable & (P[..., 2] > 0)[..., None] & np.isfinite(e2)
     return np.where(ok, e2, np.inf)
 
 
@@ -214,9 +222,10 @@ def _search(zc, usable, X, K, ranges, sets, config: RefineConfig):
     n_sets = np.minimum(ok_sets.sum(1), config.ransac_iterations)
     n_total = ok_sets.sum(1)
     n_landmarks = np.sum(np.any(usable, -1), -1)
+    n_plain = np.sum(ok_sets & ~np.any(cand, -1), 1)  # usable sets of candidates 0 only: drawn first
     best_cost = np.full(b, np.inf)
     best_R, best_t = np.tile(np.eye(3), (b, 1, 1)), np.zeros((b, 3))
-    best_inliers = np.zeros(b, np.int64)
+    best_inliers, best_plain = np.zeros(b, np.int64), np.zeros(b, np.int64)
     active = n_sets > 0
     done = 0
     while active.any() and done < ranked.shape[1]:
@@ -231,7 +240,8 @@ def _search(zc, usable, X, K, ranges, sets, config: RefineConfig):
         lo, hi = ranges[idx, 0][:, None, None], ranges[idx, 1][:, None, None]
         ok &= live[..., None] & (tz >= lo) & (tz <= hi)
         e2 = _residuals_sq(R, t, X, zc[idx][:, None, None], usable[idx][:, None, None], K)
-        cost, n_in, _ = _msac(e2, thr2)
+        cost, n_in, pick = _msac(e2, thr2)
+        n_in0 = np.sum((np.min(e2, -1) < thr2) & (pick == 0), -1)
         cost = np.where(ok, cost, np.inf).reshape(len(idx), -1)
         k = np.argmin(cost, 1)
         c = cost[np.arange(len(idx)), k]
@@ -241,10 +251,14 @@ def _search(zc, usable, X, K, ranges, sets, config: RefineConfig):
         best_R[upd] = R.reshape(len(idx), -1, 3, 3)[better, k[better]]
         best_t[upd] = t.reshape(len(idx), -1, 3)[better, k[better]]
         best_inliers[upd] = n_in.reshape(len(idx), -1)[better, k[better]]
+        best_plain[upd] = n_in0.reshape(len(idx), -1)[better, k[better]]
         done = cols[-1] + 1
         # Adaptive stop: the chance that a random usable set is all-inlier (with the right
-        # candidates) is about C(inliers, 3) / (usable sets).
-        p_good = np.array([math.comb(int(n), 3) for n in best_inliers[idx]]) / np.maximum(n_total[idx], 1)
+        # candidates) is about C(inliers, 3) / (usable sets); while the sets of candidates 0
+        # are drawn (first), among those: C(inliers at candidate 0, 3) / (such sets).
+        plain = done <= n_plain[idx]
+        good = np.where(plain, best_plain[idx], best_inliers[idx])
+        p_good = np.array([math.comb(int(n), 3) for n in good]) / np.maximum(np.where(plain, n_plain[idx], n_total[idx]), 1)
         with np.errstate(divide="ignore"):
             needed = np.log(1 - config.ransac_confidence) / np.log1p(-np.clip(p_good, 0.0, 1.0))
         needed = np.where(p_good >= 1, 1.0, np.where(p_good > 0, needed, np.inf))
@@ -289,19 +303,17 @@ def _judge(rvec, tvec, X, zc, usable, K, depth_range, config: RefineConfig, kept
         pick = np.zeros(len(X), np.int64)
     else:
         pick, kept = np.argmin(e2, -1), np.min(e2, -1) < config.ransac_reproj_px**2
-    N = len(X)
-    z = zc[np.arange(N), pick]
+    z = zc[np.arange(len(X)), pick]
+    P, uv = _project(R, t, X, K)
     with np.errstate(all="ignore"):
-        P = X @ R.T + t
-        res = z - np.stack([K[0, 0] * P[:, 0] / P[:, 2] + K[0, 1] * P[:, 1] / P[:, 2] + K[0, 2], K[1, 1] * P[:, 1] / P[:, 2] + K[1, 2]], -1)
-        checks = validity.validity_checks(P, t, res, z, K, kept, config)
+        checks = validity.validity_checks(P, t, z - uv, z, K, kept, config)
     checks["range"] = bool(depth_range[0] <= t[2] <= depth_range[1])
     if fitted_to_all:
         # A least-squares pose of all points: usable only if as many of them agree with it
         # within ransac_reproj_px as a RANSAC pose needs inliers (the RMS alone says little
         # for a satellite a few dozen pixels wide).
         checks["consensus"] = bool(np.sum(np.min(e2, -1) < config.ransac_reproj_px**2) >= config.valid_min_points)
-    checks["inliers"] = bool(np.sum(kept & np.all(np.isfinite(res), -1)) >= 4)
+    checks["inliers"] = bool(np.sum(kept & np.all(np.isfinite(z - uv), -1)) >= 4)
     return {k: bool(v) for k, v in checks.items()}, kept, np.where(kept, pick, 0)
 
 
