@@ -44,6 +44,8 @@ heatmaps:
   dark_blur_sigma: 2.0
   coord_weight: 0.0
   recrop: 0
+  candidates: 1
+  candidate_min_ratio: 0.1
 detector:
   model:
     width: 18
@@ -142,7 +144,7 @@ pose:
   huber_scale: delta
   confidence_weighting: false
   max_lm_steps: 3
-  final_lm_steps: 30
+  polish_steps: 10
   rtol: 1.0e-08
   atol: 1.0e-08
   dtype: float64

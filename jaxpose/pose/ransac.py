@@ -37,7 +37,7 @@ import numpy as np
 from jaxtyping import Bool, Float, Int
 
 from jaxpose.errors import JaxposeInputError
-from jaxpose.pose import validity
+from jaxpose.pose.validity import validity_checks
 from jaxpose.pose.config import RefineConfig
 from jaxpose.pose.p3p import p3p
 
@@ -306,7 +306,7 @@ def _judge(rvec, tvec, X, zc, usable, K, depth_range, config: RefineConfig, kept
     z = zc[np.arange(len(X)), pick]
     P, uv = _project(R, t, X, K)
     with np.errstate(all="ignore"):
-        checks = validity.validity_checks(P, t, z - uv, z, K, kept, config)
+        checks = validity_checks(P, t, z - uv, z, K, kept, config)
     checks["range"] = bool(depth_range[0] <= t[2] <= depth_range[1])
     if fitted_to_all:
         # A least-squares pose of all points: usable only if as many of them agree with it

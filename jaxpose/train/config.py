@@ -7,7 +7,7 @@ import dataclasses
 from typing import Literal
 
 from jaxpose.errors import JaxposeInputError
-from jaxpose.models.hrnet import check_upsample
+from jaxpose.models.hrnet import check_head_channels, check_upsample
 
 
 
@@ -21,7 +21,7 @@ class ModelConfig:
     stage_blocks: tuple[int, ...] = (4, 4, 4)  # basic blocks per branch in those stages
     # full: the paper's input-resolution heatmaps; concat: HRNetV2's all-branch features, 1/4 res
     head: Literal["quarter", "full", "concat"] = "full"
-    head_channels: int = 32
+    head_channels: int = 32  # the concat head's features; the full head's 1x1 conv (then half: 32 -> 16)
     upsample: int = 0  # stride-2 transposed convs ending a quarter / concat head (1: maps at 1/2)
     # Kernel initialisation: the official N(0, 0.001), or He (faster from scratch on small data).
     init: Literal["official", "he"] = "official"
@@ -32,6 +32,7 @@ class ModelConfig:
             raise JaxposeInputError(f"stem_channels must be >= 1, got {self.stem_channels!r}")
         try:
             check_upsample(self.head, self.upsample)
+            check_head_channels(self.head_channels)
         except ValueError as e:
             raise JaxposeInputError(str(e)) from e
 
@@ -56,11 +57,20 @@ class HeatmapConfig:
     # (the box rule of the ground truth), so detector errors in centre and size are corrected
     # by the landmark net itself. 0 is the paper (one pass on the detector's boxes).
     recrop: int = 0
+    # Points per landmark handed to RANSAC: the decoder's, then the next local maxima of at
+    # least candidate_min_ratio of the top peak (jaxpose.heatmaps.peak_candidates). 1 is the
+    # paper (one point per landmark).
+    candidates: int = 1
+    candidate_min_ratio: float = 0.1
 
     def __post_init__(self):
         for key in ("coord_weight", "recrop"):
             if not getattr(self, key) >= 0:
                 raise JaxposeInputError(f"heatmaps.{key} must be >= 0, got {getattr(self, key)!r}")
+        if not self.candidates >= 1:
+            raise JaxposeInputError(f"heatmaps.candidates must be >= 1, got {self.candidates!r}")
+        if not 0 < self.candidate_min_ratio <= 1:
+            raise JaxposeInputError(f"heatmaps.candidate_min_ratio must be in (0, 1], got {self.candidate_min_ratio!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -126,4 +136,6 @@ class DetectorConfig:
 
 
 # Changing these between a run and its resume does not change the trained weights.
-RUNTIME_FIELDS = ("checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop")
+RUNTIME_FIELDS = (
+    "checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop", "candidates", "candidate_min_ratio",
+)
