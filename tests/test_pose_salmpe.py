@@ -292,10 +292,11 @@ def test_gradients_match_finite_differences_at_the_defaults(grad_problem, mode):
     for name, g in grads.items():
         assert np.all(np.isfinite(np.asarray(g))), name
     rng = np.random.default_rng(4)
-    # The polished solves end on a Newton step (quadratic convergence), far more exact than
-    # these steps' difference quotients need; the steps are small so that no residual crosses
-    # the Huber kink (where the solution is only C^1) and no mask changes.
-    steps = {"points2d": 1e-4, "points3d": 1e-6, "K": 1e-3, "delta_min": 1e-5}
+    # The solves are exact to ~1e-9 in the pose (measured on these images, one direction each:
+    # central differences agree with the gradient to 3e-5, 6e-6, 6e-7 at h = 1e-2 px, but only
+    # to 5e-3 at 1e-5 px, where that noise dominates), so the steps are as large as keeps the
+    # truncation error small and every mask unchanged.
+    steps = {"points2d": 1e-2, "points3d": 1e-4, "K": 1e-1, "delta_min": 1e-2}
     for name, h in steps.items():
         for _ in range(2):
             v = rng.normal(size=np.shape(theta[name]))

@@ -283,6 +283,7 @@ def polish(y0: Float[Array, 6], args, config: RefineConfig) -> tuple[Float[Array
 
     start = (y0, jnp.asarray(False), jnp.asarray(False), jnp.asarray(0))
     if config.adjoint == "implicit":
+        args = jax.lax.stop_gradient(args)
         y, converged, _, _ = jax.lax.while_loop(
             lambda c: ~(c[1] | c[2]) & (c[3] < config.polish_steps), step, jax.lax.stop_gradient(start)
         )

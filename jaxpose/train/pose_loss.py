@@ -71,7 +71,7 @@ def pose_loss_and_grad(
 ) -> tuple[float, np.ndarray]:
     """(mean S of the poses SA-LMPE refines from the fixed (q0, t0), its gradient with respect
     to ``points2d``). Images whose final round did not converge (``lm_converged`` False: the
-    implicit adjoint's gradient would be wrong) get weight 0 in both. Computed in
+    implicit adjoint's gradient would be wrong) count in the loss, not in the gradient. Computed in
     ``config.dtype`` (inputs are cast first, so that float32 landmarks from the net reuse the
     float64 compilation)."""
     dtype = jnp.dtype(config.dtype)
@@ -80,8 +80,11 @@ def pose_loss_and_grad(
     )
     args = salmpe_args(z, X, camera, q0, t0, conf, config=config)
     res = salmpe_jit(*args, config=config)
-    weight = weight * np.asarray(res.lm_converged, dtype)
     loss, (ct_q, ct_t) = _score_and_cotangent(res.q, res.t, q_gt, t_gt, weight)
+    # The implicit adjoint is exact only where the final round converged: the other images
+    # count in the loss but add nothing to its gradient.
+    converged = np.asarray(res.lm_converged)[:, None]
+    ct_q, ct_t = np.where(converged, ct_q, 0.0), np.where(converged, ct_t, 0.0)
     grad = np.asarray(salmpe_vjp(*args, ct_q, ct_t, config=config))
     return float(loss), grad
 
