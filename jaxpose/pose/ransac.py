@@ -181,7 +181,7 @@ def _bearings(z: np.ndarray, K: np.ndarray) -> np.ndarray:
 def _project(R, t, X, K) -> tuple[np.ndarray, np.ndarray]:
     """Camera-frame points (..., N, 3) and ideal pixels (..., N, 2) of body points X (N, 3)
     under poses R (..., 3, 3), t (..., 3)."""
-    P = np.swapaxes(np.matmul(R, X.T), -1, -2) + t[..., None, :]
+    P = np.matmul(X, np.swapaxes(R, -1, -2)) + t[..., None, :]
     with np.errstate(all="ignore"):
         x, y = P[..., 0] / P[..., 2], P[..., 1] / P[..., 2]
         uv = np.stack([K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]], -1)
@@ -241,7 +241,7 @@ def _search(zc, usable, X, K, ranges, sets, config: RefineConfig):
         ok &= live[..., None] & (tz >= lo) & (tz <= hi)
         e2 = _residuals_sq(R, t, X, zc[idx][:, None, None], usable[idx][:, None, None], K)
         cost, n_in, pick = _msac(e2, thr2)
-        n_in0 = np.sum((np.min(e2, -1) < thr2) & (pick == 0), -1)
+        n_in0 = np.sum((np.min(e2, -1) < thr2) & (pick == 0), -1) if e2.shape[-1] > 1 else n_in
         cost = np.where(ok, cost, np.inf).reshape(len(idx), -1)
         k = np.argmin(cost, 1)
         c = cost[np.arange(len(idx)), k]
