@@ -1,17 +1,20 @@
 """Refine the poses of a whole fold in one call: RANSAC PnP (unless given) then SA-LMPE.
 
-    python -m experiments.refine --input corr.npz --output poses.npz [--config c.yaml] [--set key=value ...]
+    python -m experiments.refine --input corr.npz --output poses.npz [--config c.yaml] [--set key=value ...] [--devices N]
 
 Input npz: points2d (B, N, 2) 0-based pixels, points3d (N, 3) metres, K (3, 3), optional
 confidence (B, N), optional q_init (B, 4) and t_init (B, 3) (both or neither). Output npz:
 q, t, q_init, t_init, inliers, converged, pose_std. The config file's ``pose:`` section and
 ``--set pose.key=value`` (or ``--set key=value``) set RefineConfig. The last stdout line is
 the JSON of the timings in seconds: init_s, compile_s, refine_s (without compilation).
+``--devices N`` splits the batch over N local devices (on a CPU, N host devices are made
+unless XLA_FLAGS already sets their count); the poses are the one-device ones.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 import time
 from pathlib import Path
@@ -28,6 +31,7 @@ from jaxpose.io import atomic_write
 from jaxpose.pose.config import RefineConfig
 from jaxpose.pose.ransac import ransac_pnp
 from jaxpose.pose.salmpe import salmpe_args, salmpe_jit
+from jaxpose.pose.sharded import host_device_flag, pad_batch, place, refine_mesh, sharded_salmpe_jit
 
 REQUIRED = ("points2d", "points3d", "K")
 OPTIONAL = ("confidence", "q_init", "t_init")
@@ -87,8 +91,9 @@ def load_correspondences(path: str | Path) -> dict:
     return out
 
 
-def refine_file(input_path: str, output_path: str, config: RefineConfig) -> dict:
+def refine_file(input_path: str, output_path: str, config: RefineConfig, devices: int = 1) -> dict:
     jax.config.update("jax_enable_x64", True)  # before any array; float32 stays available as pose.dtype
+    mesh = refine_mesh(devices) if devices > 1 else None
     corr = load_correspondences(input_path)
     # The image size plays no part in the refinement; the principal point's double stands in.
     size = (max(1, round(2 * corr["K"][0, 2])), max(1, round(2 * corr["K"][1, 2])))
@@ -114,13 +119,18 @@ def refine_file(input_path: str, output_path: str, config: RefineConfig) -> dict
         None if "confidence" not in corr else jnp.asarray(corr["confidence"]),
         config=config,
     )
+    if mesh is None:
+        fn = jax.jit(functools.partial(salmpe_jit, config=config))
+    else:
+        fn = sharded_salmpe_jit(config, mesh)
+        args = place(pad_batch(args, mesh.size)[0], mesh)
     t0 = time.perf_counter()
-    compiled = salmpe_jit.lower(*args, config=config).compile()
+    compiled = fn.lower(*args).compile()
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     result = jax.block_until_ready(compiled(*args))
     refine_s = time.perf_counter() - t0
-
+    result = jax.tree.map(lambda a: a[: len(q_init)], result)  # without the padding
     out = {
         "q": np.asarray(result.q, np.float64),
         "t": np.asarray(result.t, np.float64),
@@ -145,8 +155,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--output", required=True, help="pose npz to write")
     parser.add_argument("--config", default=None, help="YAML file; its 'pose:' section is read")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="pose setting override")
+    parser.add_argument("--devices", type=int, default=1, help="local devices to split the batch over")
     args = parser.parse_args(argv)
-    return run_and_report(lambda: refine_file(args.input, args.output, load_refine_config(args.config, args.set)))
+    host_device_flag(args.devices)
+    return run_and_report(
+        lambda: refine_file(args.input, args.output, load_refine_config(args.config, args.set), args.devices)
+    )
 
 
 if __name__ == "__main__":

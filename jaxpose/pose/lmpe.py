@@ -45,7 +45,7 @@ from jaxpose.geometry import (
     rotvec_to_rotmat,
 )
 from jaxpose.pose.config import RefineConfig
-from jaxpose.pose.normal_cholesky import NormalCholesky
+from jaxpose.pose.normal_cholesky import NormalCholesky, cho_solve_entries, cholesky_entries
 
 MIN_DEPTH = 1e-6
 PENALTY_PX = 1e6
@@ -291,8 +291,11 @@ def pose_std(R: Float[Array, "3 3"], t: Float[Array, 3], problem: Problem) -> Fl
     r = residuals(d0)
     n = jnp.sum(kept)
     sigma2 = jnp.sum(r * r) / jnp.maximum(2 * n - 6, 1)
-    cov = sigma2 * jnp.linalg.inv(J.T @ J)
-    var = jnp.diagonal(cov)
+    # diag((J^T J)^-1) by the unrolled Cholesky factor, not jnp.linalg.inv: LAPACK's batched
+    # getrf splits its batch over XLA's CPU thread pool and blocks on it, which deadlocks when
+    # several devices of one host run it at once from that pool (SA-LMPE over a mesh hung).
+    L = cholesky_entries(J.T @ J)
+    var = sigma2 * jnp.stack([cho_solve_entries(L, e)[i] for i, e in enumerate(jnp.eye(6, dtype=t.dtype))])
     ok = (n >= 4) & jnp.all(jnp.isfinite(var)) & jnp.all(var >= 0)
     std = jnp.sqrt(jnp.where(ok, var, 1.0)) * jnp.array([180 / jnp.pi] * 3 + [1.0] * 3, t.dtype)
     return jnp.where(ok, std, jnp.inf)

@@ -1,0 +1,63 @@
+"""SA-LMPE over several devices (jaxpose.pose.sharded, refine --devices) gives the one-device poses.
+
+The device count is fixed when JAX starts, so the runs are in a subprocess with four host
+devices: the refine CLI on one device, on four (6 images: padded to 8) and on two (divides).
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from experiments.bench_refine import make_fold
+from jaxpose.errors import JaxposeInputError
+from jaxpose.pose.sharded import refine_mesh
+
+SCRIPT = textwrap.dedent(
+    """
+    import json, sys
+    import jax
+    from experiments import refine
+    corr, out = sys.argv[1], sys.argv[2]
+    for n in (1, 4, 2):
+        assert refine.main(["--input", corr, "--output", f"{out}/d{n}.npz", "--devices", str(n)]) == 0
+    print(json.dumps({"devices": len(jax.devices())}))
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("sharded")
+    fold = make_fold(6, seed=3)
+    np.savez(tmp / "corr.npz", **{k: fold[k] for k in ("points2d", "points3d", "K", "confidence")})
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run(
+        [sys.executable, "-c", SCRIPT, str(tmp / "corr.npz"), str(tmp)],
+        capture_output=True, text=True, env=env, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads(proc.stdout.strip().splitlines()[-1])["devices"] == 4
+    return {n: dict(np.load(tmp / f"d{n}.npz")) for n in (1, 2, 4)}
+
+
+@pytest.mark.parametrize("devices", [4, 2])  # 6 images: padded to 8 on four devices; 3 each on two
+def test_sharded_equals_one_device(runs, devices):
+    one, many = runs[1], runs[devices]
+    assert {k: v.shape for k, v in many.items()} == {k: v.shape for k, v in one.items()}
+    np.testing.assert_array_equal(many["inliers"], one["inliers"])
+    np.testing.assert_array_equal(many["converged"], one["converged"])
+    # Not bit-equal: XLA's code for another batch shape rounds differently (on one device, a
+    # batch's first images refined alone differ by ~1e-10 as well).
+    for key in ("q", "t", "pose_std"):
+        np.testing.assert_allclose(many[key], one[key], rtol=1e-7, atol=1e-9)
+    assert not np.array_equal(one["q"], one["q_init"])  # the refinement moved the poses
+
+
+def test_more_devices_than_present_is_an_error():
+    with pytest.raises(JaxposeInputError, match="--devices 9: this process has"):
+        refine_mesh(9)
