@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 from experiments.train_landmarks import finish, parser, run_config, setup
+from jaxpose import distributed
 from jaxpose.io import atomic_write_json
 from jaxpose.train.loop import train
 from jaxpose.train.tasks import box_scores, detector_task, predict_all
@@ -31,7 +32,9 @@ def main(argv: list[str] | None = None) -> dict:
     )
     report = {"fold": run.fold, "train_images": len(train_idx), "train_seconds": time.perf_counter() - t0}
     boxes, _, _ = predict_all(task, cfg, state.variables, held, run.batch_size, run.workers)
-    atomic_write_json(out / "heldout_boxes.json", {ds.filenames[i]: [float(v) for v in b] for i, b in zip(held, boxes)})
+    if distributed.is_writer():
+        boxes_json = {ds.filenames[i]: [float(v) for v in b] for i, b in zip(held, boxes)}
+        atomic_write_json(out / "heldout_boxes.json", boxes_json)
     report["boxes"] = box_scores(truth, held, boxes)
     return finish(out, report)
 

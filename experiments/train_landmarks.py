@@ -6,20 +6,21 @@
 Crops come from the ground-truth boxes (jittered while training); the held-out fold is
 scored on ground-truth boxes and, with ``--boxes``, on the detector's. Prints and writes
 ``eval.json``: median / mean / p90 landmark error in pixels of the (scaled) images.
-Multi-host: start one process per host after ``jax.distributed.initialize()`` (see README).
+Several processes (hosts, or one process per GPU): start the same command in each with
+``--distributed`` (see README); process 0 writes the results.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import logging
 import time
 from pathlib import Path
 
 import numpy as np
 
-from jaxpose.config import add_config_arguments, config_to_dict, load_config
+from jaxpose import distributed
+from jaxpose.config import Config, add_config_arguments, config_to_dict, load_config
 from jaxpose.data import fold_indices, open_split, train_split
 from jaxpose.data.tango import TANGO_LANDMARKS
 from jaxpose.errors import JaxposeInputError
@@ -39,12 +40,13 @@ def parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.add_argument("--landmarks", default=None, help="3D landmarks JSON (default: the Tango model's 11 points)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    distributed.add_arguments(p)
     return p
 
 
 def setup(args: argparse.Namespace):
     """(config, dataset, landmark points, ground truth, train indices, held-out indices)."""
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    distributed.initialize(args)
     cfg = load_config(args.config, args.overrides)
     root = Path(cfg.data.root)
     if not root.exists():
@@ -66,8 +68,9 @@ def run_config(cfg: Config, sections: tuple[str, ...]) -> dict:
 
 
 def finish(out: Path, report: dict) -> dict:
-    atomic_write_json(out / "eval.json", report)
-    print(json.dumps(report))
+    if distributed.is_writer():
+        atomic_write_json(out / "eval.json", report)
+        print(json.dumps(report))
     return report
 
 

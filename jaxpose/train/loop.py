@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import json
+import logging
 import math
 import time
 from pathlib import Path
@@ -19,6 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from jaxpose.data.crops import colour_jitter
+from jaxpose.distributed import is_writer
 from jaxpose.errors import JaxposeInputError
 from jaxpose.models import init_variables
 from jaxpose.train.checkpoint import Checkpoints
@@ -32,9 +34,13 @@ from jaxpose.train.sharding import (
     put_batch,
     put_replicated,
     replicated,
+    to_local,
 )
 from jaxpose.train.state import TrainState, lr_schedule, make_optimizer
 from jaxpose.train.tasks import Task, to_input
+
+
+log = logging.getLogger(__name__)
 
 
 class TrainingDiverged(RuntimeError):
@@ -86,7 +92,10 @@ def train(
     """Train ``task`` for ``cfg.epochs``; ``config`` (plain dict) is stored with each checkpoint.
 
     Checkpoints go to ``out_dir/checkpoints``, metrics to ``out_dir/metrics.jsonl``.
-    ``on_step(step)`` runs after each step (and its checkpoint).
+    ``on_step(step)`` runs after each step (and its checkpoint). In a multi-process run every
+    process calls this with the same arguments (``out_dir`` on a shared file system); process 0
+    writes the metrics and shows the progress bar, the others log each metrics record. The
+    state returned is this process's copy.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -112,9 +121,9 @@ def train(
             state = state.with_checkpoint_tree(put_replicated(tree, mesh))
         step_fn = make_train_step(task, cfg.augment, mesh)
         key = put_replicated(jax.random.key(cfg.seed), mesh)
-        log = _MetricsLog(out_dir / "metrics.jsonl", task.name)
+        metrics = _MetricsLog(out_dir / "metrics.jsonl", task.name)
         start = int(state.step)
-        bar = tqdm(total=total, initial=start, desc=task.name, disable=not progress, unit="step")
+        bar = tqdm(total=total, initial=start, desc=task.name, disable=not (progress and is_writer()), unit="step")
         for batch in loader.iterate(start, total):
             t0 = time.perf_counter()
             new_state, loss = step_fn(state, put_batch(batch.arrays, mesh), key)
@@ -127,19 +136,21 @@ def train(
                 )
             state, step = new_state, batch.step + 1
             ckpt.save(step, state.checkpoint_tree(), _meta(config, step, spe), force=step == total)
-            record = log.add(
+            record = metrics.add(
                 step=step, loss=loss, skipped=batch.skipped,
                 step_images_per_s=cfg.batch_size / step_seconds,
                 loader_images_per_s=loader.images_per_second(batch),
             )
             if step % cfg.log_every == 0 or step == total:
-                log.write(epoch=step / spe, lr=float(schedule(step)))
+                line = metrics.write(epoch=step / spe, lr=float(schedule(step)))
+                if not is_writer():
+                    log.info("%s: step %d/%d, loss %.4g", task.name, step, total, line["loss"])
             bar.update(1)
             bar.set_postfix(loss=f"{loss:.3g}", img_s=f"{record['step_images_per_s']:.1f}")
             if on_step is not None:
                 on_step(step)
         bar.close()
-        return state
+        return to_local(state)
     finally:
         ckpt.close()
 
@@ -161,7 +172,8 @@ class _MetricsLog:
         self.pending.append(values)
         return values
 
-    def write(self, **extra) -> None:
+    def write(self, **extra) -> dict:
+        """Append the record (process 0 only) and return it."""
         last = self.pending[-1]
         record = {
             "task": self.task,
@@ -173,6 +185,8 @@ class _MetricsLog:
             "elapsed_s": time.perf_counter() - self.t0,
             **extra,
         }
-        with open(self.path, "a") as f:
-            f.write(json.dumps(record) + "\n")
+        if is_writer():
+            with open(self.path, "a") as f:
+                f.write(json.dumps(record) + "\n")
         self.pending = []
+        return record

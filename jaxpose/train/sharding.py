@@ -49,4 +49,22 @@ def put_batch(local: dict[str, np.ndarray], mesh: Mesh) -> dict[str, jax.Array]:
 
 
 def put_replicated(tree: Any, mesh: Mesh) -> Any:
-    return jax.device_put(tree, replicated(mesh))
+    """``tree`` (the same values in every process) on every device of ``mesh``."""
+    sharding = replicated(mesh)
+    if sharding.is_fully_addressable:
+        return jax.device_put(tree, sharding)
+    # device_put cannot reach other processes' devices: each process supplies its (full) copy.
+    return jax.tree.map(lambda x: _replicate_across_processes(x, sharding), tree)
+
+
+def _replicate_across_processes(x: Any, sharding: NamedSharding) -> jax.Array:
+    if jax.dtypes.issubdtype(getattr(x, "dtype", None), jax.dtypes.prng_key):
+        data = jax.make_array_from_process_local_data(sharding, np.asarray(jax.random.key_data(x)))
+        return jax.random.wrap_key_data(data, impl=jax.random.key_impl(x))
+    return jax.make_array_from_process_local_data(sharding, np.asarray(x))
+
+
+def to_local(tree: Any) -> Any:
+    """Replicated arrays spanning several processes as this process's copy (on one local
+    device), for work each process does alone (prediction); other arrays unchanged."""
+    return jax.tree.map(lambda a: a if a.is_fully_addressable else a.addressable_data(0), tree)
