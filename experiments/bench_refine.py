@@ -5,6 +5,8 @@
 One run: synthetic correspondences like predicted landmarks (noise growing with range, a
 few percent gross outliers with low confidence), RANSAC PnP initial poses, then
   * jaxpose SA-LMPE, compile timed apart, warm runs (median of --repeats);
+  * with --devices N, the same over N local devices (jaxpose.pose.sharded; on a CPU, N host
+    devices sharing its cores), and its largest pose difference from the one-device run;
   * the same schedule image by image with COLMAP's Ceres refiner
     (pycolmap.refine_absolute_pose, loss scale set to the round's Huber scale);
   * OpenCV solvePnPRefineLM per image on the initial pose's inliers (< ransac_reproj_px);
@@ -31,6 +33,7 @@ from jaxpose.data.tango import TANGO_LANDMARKS
 from jaxpose.geometry import Camera
 from jaxpose.geometry.host import project_np, quat_to_rotmat_np
 from jaxpose.pose.config import RefineConfig
+from jaxpose.pose.sharded import host_device_flag
 
 SPEED_K = Camera.speed().K
 
@@ -256,6 +259,7 @@ def run(args) -> dict:
     from jaxpose.metrics import kpec_score
     from jaxpose.pose.ransac import ransac_pnp
     from jaxpose.pose.salmpe import salmpe_args, salmpe_jit
+    from jaxpose.pose.sharded import pad_batch, place, refine_mesh, sharded_salmpe_jit
 
     config = RefineConfig(max_lm_steps=args.max_lm_steps)
     fold = make_fold(args.n, seed=args.seed)
@@ -303,6 +307,25 @@ def run(args) -> dict:
         compile_s=compile_s, converged=float(res.converged.mean()),
         removed_per_image=float((~res.inliers).sum(1).mean()),
     )
+    if args.devices > 1:
+        mesh = refine_mesh(args.devices)
+        a, _ = pad_batch(
+            salmpe_args(jnp.asarray(z), jnp.asarray(X), camera, jnp.asarray(init.q), jnp.asarray(init.t),
+                        jnp.asarray(conf), config=config),
+            mesh.size,
+        )
+        a = place(a, mesh)
+        t0 = time.perf_counter()
+        compiled = sharded_salmpe_jit(config, mesh).lower(*a).compile()
+        c_s = time.perf_counter() - t0
+        s, r = _timed(lambda: jax.block_until_ready(compiled(*a)), args.repeats)
+        r = jax.tree.map(lambda v: np.asarray(v)[: args.n], r)
+        rot, rel_t = _pose_diff(r.q, r.t, res.q, res.t)
+        row(
+            f"  the same over {args.devices} devices", args.n, s, r.q, r.t, compile_s=c_s,
+            max_rot_diff_vs_one_device_rad=float(rot.max()), max_rel_t_diff_vs_one_device=float(rel_t.max()),
+            inlier_masks_differ=int(np.any(r.inliers != res.inliers, axis=1).sum()),
+        )
 
     sweep = []
     for steps in args.steps_sweep:
@@ -397,7 +420,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n-slow", type=int, default=200, help="images for the slow per-image baselines")
     parser.add_argument("--check-n", type=int, default=200, help="images for the pyceres correctness check")
     parser.add_argument("--skip-ceres", action="store_true", help="skip pycolmap and pyceres (bench extra)")
+    parser.add_argument("--devices", type=int, default=1, help="also time SA-LMPE split over this many devices")
     args = parser.parse_args(argv)
+    host_device_flag(args.devices)  # before JAX starts its backend
     summary = run(args)
     print(json.dumps(summary))
     return 0 if summary["check"] is None or summary["check"]["pass_1e-6"] else 1

@@ -20,6 +20,10 @@ stage it reached; training resumes from its last checkpoint):
 
 ``--fold all`` runs every fold into ``<out>/fold<k>`` and aggregates them in ``<out>``.
 The last stdout line is the fold's (or the aggregate's) metrics as JSON.
+
+``--distributed``: one process per host (or GPU), ``--out`` on a shared file system. All
+train the two nets together; process 0 alone runs the other stages and writes every file,
+the others wait for it between stages (``--barrier-timeout``).
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ import numpy as np
 
 from experiments import triangulate as triangulate_cli
 from experiments.cli import run_and_report
+from jaxpose import distributed
 from jaxpose.config import Config, add_config_arguments, config_to_dict, load_config
 from jaxpose.data import fold_indices, open_split, train_split
 from jaxpose.data.synthetic import write_dataset
@@ -67,6 +72,7 @@ STAGES = ["data", "landmarks", "ground_truth", "detector", "landmark_net", "init
 DETECTOR_SECTIONS = ("data", "landmarks", "detector")
 LANDMARK_SECTIONS = ("data", "landmarks", "model", "heatmaps", "train")
 MONTAGE_IMAGES = 8
+_log = logging.getLogger("cv_fold")
 QUICK_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "quick.yaml"
 
 
@@ -127,7 +133,8 @@ def stage_detector(cfg, ds, truth, train_idx, held, run_dir: Path, progress: boo
     state = train(task, run, train_idx, run_dir / "detector", config=sections(cfg, DETECTOR_SECTIONS),
                   resume=True, progress=progress)
     boxes, conf, valid = predict_all(task, cfg, state.variables, held, run.batch_size, run.workers)
-    atomic_write(run_dir / "boxes.npz", lambda p: np.savez(p, boxes=boxes, confidence=conf, valid=valid))
+    if distributed.is_writer():
+        atomic_write(run_dir / "boxes.npz", lambda p: np.savez(p, boxes=boxes, confidence=conf, valid=valid))
     return {**iou_report(truth.boxes[held][valid], boxes[valid]), "skipped_images": int((~valid).sum())}
 
 
@@ -141,7 +148,8 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
     boxes[held] = np.where(box_valid[:, None], held_boxes, truth.boxes[held])
     uv, conf, valid = predict_landmarks(ds, points, cfg, truth, state.variables, held, boxes)
     valid &= box_valid
-    atomic_write(run_dir / "landmarks_pred.npz", lambda p: np.savez(p, uv=uv, confidence=conf, valid=valid))
+    if distributed.is_writer():
+        atomic_write(run_dir / "landmarks_pred.npz", lambda p: np.savez(p, uv=uv, confidence=conf, valid=valid))
     return {**_landmark_error(truth, held, uv, valid), "skipped_images": int((~valid).sum())}
 
 
@@ -273,8 +281,10 @@ def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True) -> di
         detector=dataclasses.replace(cfg.detector, train=dataclasses.replace(cfg.detector.train, fold=fold)),
     )
     run_dir.mkdir(parents=True, exist_ok=True)
-    _check_run_config(cfg, run_dir)
-    runner = StageRunner(run_dir, STAGES)
+    writer = distributed.is_writer()
+    if writer:
+        _check_run_config(cfg, run_dir)
+    runner = StageRunner(run_dir, STAGES, echo=print if writer else _log.info, writer=writer, sync=distributed.barrier)
     runner.run("data", lambda: stage_data(cfg))
     ds = open_split(cfg.data.root, train_split(cfg.data.root), scale=cfg.data.scale, skip_bad=cfg.data.skip_bad)
     train_idx, held = fold_indices(len(ds), fold, cfg.data.n_folds)
@@ -282,15 +292,19 @@ def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True) -> di
     points = np.asarray(read_landmarks(run_dir / "landmarks.json").points)
     runner.run("ground_truth", lambda: stage_ground_truth(ds, points, cfg, run_dir))
     truth = load_truth(run_dir)
-    runner.run("detector", lambda: stage_detector(cfg, ds, truth, train_idx, held, run_dir, progress))
-    runner.run("landmark_net", lambda: stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir, progress))
+    runner.run("detector", lambda: stage_detector(cfg, ds, truth, train_idx, held, run_dir, progress), everywhere=True)
+    runner.run(
+        "landmark_net", lambda: stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir, progress),
+        everywhere=True,
+    )
     runner.run("init", lambda: stage_init(cfg, ds, points, run_dir))
     runner.run("refine", lambda: stage_refine(cfg, ds, points, run_dir))
     runner.run("score", lambda: stage_score(fold, run_dir, truth, held, ds))
     metrics = runner.run("report", lambda: stage_report(run_dir, truth, held, ds, points))
     metrics["timings_s"] = runner.timings()
-    write_report(run_dir, metrics, f"jaxpose cross-validation, fold {fold}")
-    atomic_write_json(run_dir / "metrics.json", metrics)
+    if writer:
+        write_report(run_dir, metrics, f"jaxpose cross-validation, fold {fold}")
+        atomic_write_json(run_dir / "metrics.json", metrics)
     return metrics
 
 
@@ -328,8 +342,9 @@ def run_all(cfg: Config, run_dir: Path, progress: bool = True) -> dict:
         "outliers_per_image": float((n * [m["outliers_per_image"] for m in per_fold]).sum() / n.sum()),
         "timings_s": {k: float(sum(m["timings_s"][k] for m in per_fold)) for k in per_fold[0]["timings_s"]},
     }
-    write_report(run_dir, agg, f"jaxpose {len(per_fold)}-fold cross-validation")
-    atomic_write_json(run_dir / "metrics.json", agg)
+    if distributed.is_writer():
+        write_report(run_dir, agg, f"jaxpose {len(per_fold)}-fold cross-validation")
+        atomic_write_json(run_dir / "metrics.json", agg)
     return agg
 
 
@@ -340,11 +355,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fold", default="1", help="held-out fold, 1..data.n_folds, or 'all'")
     parser.add_argument("--out", default="runs/quick", help="run folder")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    distributed.add_arguments(parser)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     jax.config.update("jax_enable_x64", True)
 
     def job() -> dict:
+        distributed.initialize(args)
         cfg = load_config(args.config, args.overrides)
         if args.fold == "all":
             return run_all(cfg, Path(args.out), not args.no_progress)

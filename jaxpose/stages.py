@@ -4,6 +4,11 @@ a kill skips the finished stages and redoes at most the one that was interrupted
 
 A stage is a function returning a JSON-able summary; its large outputs (arrays, models)
 are written by the stage itself, atomically, under ``run_dir``.
+
+Several processes (a multi-process run, ``run_dir`` on a shared file system): the writer
+(process 0) runs each stage and records it; the others run only the stages marked
+``everywhere`` (those that train together), then every process waits at ``sync`` so the
+others read what the writer wrote.
 """
 
 from __future__ import annotations
@@ -23,12 +28,22 @@ log = logging.getLogger(__name__)
 class StageRunner:
     """Runs named stages in order, skipping those recorded as done."""
 
-    def __init__(self, run_dir: str | Path, stage_names: list[str], *, echo: Callable[[str], None] = print):
+    def __init__(
+        self,
+        run_dir: str | Path,
+        stage_names: list[str],
+        *,
+        echo: Callable[[str], None] = print,
+        writer: bool = True,
+        sync: Callable[[str], None] | None = None,
+    ):
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.path = self.run_dir / "stages.json"
         self.names = list(stage_names)
         self.echo = echo
+        self.writer = writer
+        self.sync = sync
         self.record = self._read()
 
     def _read(self) -> dict:
@@ -51,17 +66,24 @@ class StageRunner:
     def timings(self) -> dict[str, float]:
         return {k: v["seconds"] for k, v in self.record.items()}
 
-    def run(self, name: str, fn: Callable[[], dict]) -> dict:
-        """``fn()`` unless ``name`` is already done; returns the stage's summary."""
+    def run(self, name: str, fn: Callable[[], dict], *, everywhere: bool = False) -> dict:
+        """``fn()`` unless ``name`` is already done; returns the stage's summary. ``everywhere``:
+        every process runs it (not only the writer)."""
         k = self.names.index(name) + 1
         if self.done(name):
             self.echo(f"[{k}/{len(self.names)}] {name}: done earlier ({self.record[name]['seconds']:.1f} s), skipped")
             return self.summary(name)
         self.echo(f"[{k}/{len(self.names)}] {name} ...")
         start = time.perf_counter()
-        summary = fn() or {}
+        summary = (fn() or {}) if self.writer or everywhere else None
         seconds = time.perf_counter() - start
-        self.record[name] = {"seconds": seconds, "summary": summary}
-        atomic_write_json(self.path, self.record)
+        if self.writer:
+            self.record[name] = {"seconds": seconds, "summary": summary}
+            atomic_write_json(self.path, self.record)
+        if self.sync is not None:
+            self.sync(name)
+            if not self.writer:
+                self.record = self._read()
+                summary = self.summary(name)
         self.echo(f"[{k}/{len(self.names)}] {name}: {seconds:.1f} s")
         return summary

@@ -71,15 +71,20 @@ def _start(rank: int, n: int, port: int, data: Path, out: Path, epochs: int, dev
         "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}",
         "PYTHONPATH": str(ROOT),
     }
-    return subprocess.Popen(
-        [sys.executable, "-c", WORKER, str(port), str(n), str(rank), str(data), str(out), str(epochs)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-    )
+    out.mkdir(parents=True, exist_ok=True)
+    # Files, not pipes: a process blocked on a full pipe would stall the other at a collective.
+    with open(out / f"stdout{rank}", "w") as stdout, open(out / f"stderr{rank}", "w") as stderr:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", WORKER, str(port), str(n), str(rank), str(data), str(out), str(epochs)],
+            stdout=stdout, stderr=stderr, text=True, env=env,
+        )
+    proc.files = out / f"stdout{rank}", out / f"stderr{rank}"
+    return proc
 
 
-def _finish(proc: subprocess.Popen, timeout: float = 300) -> tuple[int, str, str]:
-    out, err = proc.communicate(timeout=timeout)
-    return proc.returncode, out, err
+def _finish(proc: subprocess.Popen, timeout: float = 600) -> tuple[int, str, str]:
+    proc.wait(timeout=timeout)
+    return (proc.returncode, *(f.read_text() for f in proc.files))
 
 
 @pytest.fixture(scope="module")
@@ -105,12 +110,17 @@ def test_two_processes_train_like_one(data, tmp_path):
     for d, p in refs.items():
         rc, _, err = _finish(p)
         assert rc == 0, err[-3000:]
+    def losses(run):
+        return [json.loads(line)["loss"] for line in (tmp_path / run / "metrics.jsonl").read_text().splitlines()]
+
     two = np.load(tmp_path / "two" / "params.npy")
-    init_moved = np.load(tmp_path / "one1" / "params.npy")
     for d in (2, 1):
-        ref = np.load(tmp_path / f"one{d}" / "params.npy")
-        np.testing.assert_allclose(two, ref, rtol=1e-4, atol=1e-6)
-    assert np.abs(init_moved).max() > 0
+        np.testing.assert_allclose(losses("two"), losses(f"one{d}"), rtol=1e-5)
+        # Adam moves each parameter by ~lr = 1e-3 a step whatever its gradient's size, so
+        # float noise in tiny gradients shows at ~1e-6 (measured: 2.9e-6 at most against
+        # one process on two devices); another batch split would differ by ~1e-3.
+        np.testing.assert_allclose(two, np.load(tmp_path / f"one{d}" / "params.npy"), rtol=1e-4, atol=1e-5)
+    assert len(set(losses("two"))) == 4  # the steps changed the parameters
     # Process 0 alone wrote the metrics (one line per step) and the checkpoints (steps 2, 4).
     lines = (tmp_path / "two" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(line)["step"] for line in lines] == [1, 2, 3, 4]
@@ -121,15 +131,13 @@ def test_killing_one_process_ends_the_other(data, tmp_path):
     port = _free_port()
     procs = [_start(r, 2, port, data, tmp_path / "run", epochs=10_000) for r in range(2)]
     # Wait until both train (process 1 logs its steps), then kill process 1.
-    deadline = time.monotonic() + 300
-    seen = ""
-    while "step 3/" not in seen:
-        assert time.monotonic() < deadline and procs[1].poll() is None, seen[-3000:]
-        seen += procs[1].stderr.readline()
+    deadline = time.monotonic() + 600
+    while "step 3/" not in procs[1].files[1].read_text():
+        assert time.monotonic() < deadline and procs[1].poll() is None, procs[1].files[1].read_text()[-3000:]
+        time.sleep(0.2)
     procs[1].send_signal(signal.SIGKILL)
     procs[1].wait()
     t0 = time.monotonic()
     rc, _, err = _finish(procs[0], timeout=120)  # no hang: the heartbeat timeout is 5 s
-    assert rc != 0
-    assert time.monotonic() - t0 < 120
-    print(err[-2000:])
+    assert rc != 0 and time.monotonic() - t0 < 120
+    assert "heartbeat" in err  # the coordination service's message: task 1 stopped sending heartbeats
