@@ -33,6 +33,7 @@ model:
   upsample: 0
   init: official
   dtype: float32
+  conv_path: auto
 heatmaps:
   input_size: 768
   margin: 1.25
@@ -63,6 +64,7 @@ detector:
     upsample: 0
     init: official
     dtype: float32
+    conv_path: auto
   train:
     seed: 0
     fold: 1

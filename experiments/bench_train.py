@@ -17,7 +17,8 @@ bf16 (``model.dtype: bfloat16`` against autocast), interleaved in one run: HRNet
 
 ``--train-step`` times the config's own jitted train steps (landmark net and detector, at
 their ``batch_size``, on random batches): the median images/s of ``--repeats`` timed runs of
-``--iters`` steps each, after an untimed warm-up run (compiling, and the first run after).
+``--iters`` steps each, after an untimed warm-up run (compiling, and the first run after);
+``--conv-paths xla,cpu`` times each ``model.conv_path`` interleaved, with ratios to the first.
 
 The official W32 is 7.1 GMACs (14.2 GFLOPs) at 256x192 with 17 joints; that case is
 reported too, to check the topology against it.
@@ -42,6 +43,7 @@ from experiments.cli import parse_args
 from jaxpose.config import Config, add_config_arguments, load_config
 from jaxpose.data.tango import TANGO_LANDMARKS
 from jaxpose.errors import JaxposeInputError
+from jaxpose.models.conv import CONV_PATHS
 from jaxpose.models import DETECTOR_OUTPUTS, HRNet, build_hrnet, init_variables
 from jaxpose.train.loop import initial_state, make_train_step
 from jaxpose.train.sharding import batch_mesh, put_batch
@@ -147,12 +149,33 @@ def median_images_per_s(runners: dict[str, Callable[[int], float]], n: int, iter
     return {name: {"images_per_s": float(np.median(r)), "runs": [round(x, 3) for x in r]} for name, r in runs.items()}
 
 
-def train_step_images_per_s(task, train_cfg, iters: int, repeats: int) -> dict:
-    """Median images/s of the task's train step over ``repeats`` runs of ``iters`` steps."""
-    n, side = train_cfg.batch_size, task.input_size
-    run, _ = flax_runner(task, train_cfg, random_batch(n, side))
-    timed = median_images_per_s({"flax": run}, n, iters, repeats)["flax"]
-    return {**timed, "batch": n, "input": side}
+def with_conv_path(cfg: Config, path: str) -> Config:
+    """``cfg`` with both nets on ``model.conv_path`` ``path``."""
+    det = dataclasses.replace(cfg.detector, model=dataclasses.replace(cfg.detector.model, conv_path=path))
+    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, conv_path=path), detector=det)
+
+
+def train_steps_images_per_s(cfg: Config, conv_paths: list[str], iters: int, repeats: int) -> dict:
+    """Per net of the config: median images/s of its train step over ``repeats`` runs of
+    ``iters`` steps, for each of ``conv_paths`` (interleaved), their compile seconds and the
+    ratio of each path to the first."""
+    report = {}
+    for net in ("landmark_net", "detector"):
+        runners, entry = {}, {}
+        for path in conv_paths:
+            c = with_conv_path(cfg, path)
+            task, train_cfg = (
+                (landmark_training(c, len(TANGO_LANDMARKS)), c.train) if net == "landmark_net" else (detector_training(c), c.detector.train)
+            )
+            n, side = train_cfg.batch_size, task.input_size
+            runners[path], compile_s = flax_runner(task, train_cfg, random_batch(n, side))
+            entry[f"compile_{path}_s"] = round(compile_s, 2)
+        timed = median_images_per_s(runners, n, iters, repeats)
+        for path, t in timed.items():
+            entry[path] = t
+            entry[f"ratio_{path}"] = t["images_per_s"] / timed[conv_paths[0]]["images_per_s"]
+        report[net] = {**entry, "batch": n, "input": side}
+    return report
 
 
 def w32_config(cfg: Config) -> Config:
@@ -257,6 +280,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument(
         "--cases", default=",".join(CASES), help=f"comma-separated cases of --against-torch, of {','.join(CASES)}"
     )
+    p.add_argument(
+        "--conv-paths", default="auto", help="--train-step: comma-separated model.conv_path values, timed interleaved"
+    )
     p.add_argument("--compile-only", action="store_true", help="--against-torch: only flax's compile times")
     p.add_argument("--torch-threads", type=int, default=2, help="torch.set_num_threads for --against-torch")
     p.add_argument("--batch", type=int, default=4)
@@ -278,13 +304,10 @@ def main(argv: list[str] | None = None) -> dict:
     elif args.params_only:
         report = {"params": landmark_params()}
     elif args.train_step:
-        report = {
-            "devices": [str(d) for d in jax.devices()],
-            "landmark_net": train_step_images_per_s(
-                landmark_training(cfg, len(TANGO_LANDMARKS)), cfg.train, args.iters, args.repeats
-            ),
-            "detector": train_step_images_per_s(detector_training(cfg), cfg.detector.train, args.iters, args.repeats),
-        }
+        paths = [c for c in args.conv_paths.split(",") if c]
+        if not paths or set(paths) - set(CONV_PATHS):
+            raise JaxposeInputError(f"--conv-paths {args.conv_paths!r}: expected some of {list(CONV_PATHS)}")
+        report = {"devices": [str(d) for d in jax.devices()], **train_steps_images_per_s(cfg, paths, args.iters, args.repeats)}
     else:
         det = cfg.detector
         report = {

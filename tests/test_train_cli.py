@@ -1,6 +1,8 @@
 """The training CLIs end to end on a tiny synthetic set: detector boxes feed the landmark net."""
 
 import json
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -60,7 +62,29 @@ def test_bench_train_step_times_both_nets_of_the_config(tmp_path, capsys):
     )
     report = bench_train.main(["--train-step", "--config", str(cfg), "--iters", "1", "--repeats", "2"])
     for net in ("landmark_net", "detector"):
-        r = report[net]
-        assert (r["batch"], r["input"], len(r["runs"])) == (2, 64, 2)
-        assert r["images_per_s"] > 0 and min(r["runs"]) <= r["images_per_s"] <= max(r["runs"])
+        r, timed = report[net], report[net]["auto"]
+        assert (r["batch"], r["input"], len(timed["runs"]), r["ratio_auto"]) == (2, 64, 2, 1.0)
+        assert timed["images_per_s"] > 0 and min(timed["runs"]) <= timed["images_per_s"] <= max(timed["runs"])
     assert json.loads(capsys.readouterr().out) == report
+
+
+def test_bench_against_torch_without_torch_says_how_to_install_it(monkeypatch):
+    monkeypatch.setitem(sys.modules, "torch", None)  # import torch now raises ImportError
+    with pytest.raises(JaxposeInputError, match=r"pip install -e \".\[torch\]\""):
+        bench_train.main(["--against-torch", "--cases", "detector"])
+
+
+@pytest.mark.parametrize("case", ["w32", "quick_landmark_net", "quick_detector"])
+def test_torch_twin_has_the_parameter_count_of_the_flax_net(case):
+    torch_hrnet = pytest.importorskip("experiments.torch_hrnet")  # the optional torch extra
+    from jaxpose.config import load_config
+    from jaxpose.models import build_hrnet
+
+    quick = load_config(Path(__file__).resolve().parents[1] / "configs" / "quick.yaml")
+    model, n_out, side = {
+        "w32": (bench_train.w32_config(quick).model, 11, 256),
+        "quick_landmark_net": (quick.model, 11, 128),
+        "quick_detector": (quick.detector.model, 3, 128),
+    }[case]
+    net = torch_hrnet.HRNet(model, n_out)
+    assert torch_hrnet.n_params(net) == bench_train.n_params(build_hrnet(model, n_out), (1, side, side, 1))

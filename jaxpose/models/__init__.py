@@ -27,6 +27,7 @@ def build_hrnet(cfg: "ModelConfig", n_out: int) -> HRNet:
         head_channels=cfg.head_channels,
         upsample=cfg.upsample,
         dtype=jnp.dtype(cfg.dtype),
+        conv_path=cfg.conv_path,
     )
 
 

@@ -26,6 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from jaxpose.models.conv import ConvPath, conv_function
+
 BN_MOMENTUM = 0.9
 BN_EPSILON = 1e-5
 BOTTLENECK_EXPANSION = 4
@@ -46,6 +48,7 @@ class ConvBN(nn.Module):
     stride: int = 1
     relu: bool = True
     dtype: jnp.dtype = jnp.float32
+    conv_path: ConvPath = "auto"  # see jaxpose.models.conv
 
     @nn.compact
     def __call__(self, x: Float[Array, "b h w c"], train: bool) -> Float[Array, "b h2 w2 f"]:
@@ -56,6 +59,7 @@ class ConvBN(nn.Module):
             padding=_pad(self.kernel),
             use_bias=False,
             dtype=self.dtype,
+            conv_general_dilated=conv_function(self.conv_path),
         )(x)
         x = nn.BatchNorm(
             use_running_average=not train, momentum=BN_MOMENTUM, epsilon=BN_EPSILON, dtype=self.dtype
@@ -66,28 +70,30 @@ class ConvBN(nn.Module):
 class BasicBlock(nn.Module):
     features: int
     dtype: jnp.dtype = jnp.float32
+    conv_path: ConvPath = "auto"
 
     @nn.compact
     def __call__(self, x, train: bool):
-        y = ConvBN(self.features, dtype=self.dtype)(x, train)
-        y = ConvBN(self.features, relu=False, dtype=self.dtype)(y, train)
+        y = ConvBN(self.features, dtype=self.dtype, conv_path=self.conv_path)(x, train)
+        y = ConvBN(self.features, relu=False, dtype=self.dtype, conv_path=self.conv_path)(y, train)
         if x.shape[-1] != self.features:
-            x = ConvBN(self.features, kernel=1, relu=False, dtype=self.dtype)(x, train)
+            x = ConvBN(self.features, kernel=1, relu=False, dtype=self.dtype, conv_path=self.conv_path)(x, train)
         return nn.relu(x + y)
 
 
 class Bottleneck(nn.Module):
     planes: int
     dtype: jnp.dtype = jnp.float32
+    conv_path: ConvPath = "auto"
 
     @nn.compact
     def __call__(self, x, train: bool):
         out = self.planes * BOTTLENECK_EXPANSION
-        y = ConvBN(self.planes, kernel=1, dtype=self.dtype)(x, train)
-        y = ConvBN(self.planes, dtype=self.dtype)(y, train)
-        y = ConvBN(out, kernel=1, relu=False, dtype=self.dtype)(y, train)
+        y = ConvBN(self.planes, kernel=1, dtype=self.dtype, conv_path=self.conv_path)(x, train)
+        y = ConvBN(self.planes, dtype=self.dtype, conv_path=self.conv_path)(y, train)
+        y = ConvBN(out, kernel=1, relu=False, dtype=self.dtype, conv_path=self.conv_path)(y, train)
         if x.shape[-1] != out:
-            x = ConvBN(out, kernel=1, relu=False, dtype=self.dtype)(x, train)
+            x = ConvBN(out, kernel=1, relu=False, dtype=self.dtype, conv_path=self.conv_path)(x, train)
         return nn.relu(x + y)
 
 
@@ -102,13 +108,14 @@ class HRModule(nn.Module):
     blocks: int
     multi_scale_output: bool = True
     dtype: jnp.dtype = jnp.float32
+    conv_path: ConvPath = "auto"
 
     @nn.compact
     def __call__(self, xs: list, train: bool) -> list:
         xs = list(xs)
         for i, c in enumerate(self.channels):
             for _ in range(self.blocks):
-                xs[i] = BasicBlock(c, dtype=self.dtype)(xs[i], train)
+                xs[i] = BasicBlock(c, dtype=self.dtype, conv_path=self.conv_path)(xs[i], train)
         if len(xs) == 1:
             return xs
         n_out = len(xs) if self.multi_scale_output else 1
@@ -118,11 +125,11 @@ class HRModule(nn.Module):
         """Branch j brought to branch i's resolution and channels."""
         x, c = xs[j], self.channels
         if j > i:  # lower resolution: 1x1 conv, then nearest upsampling
-            x = ConvBN(c[i], kernel=1, relu=False, dtype=self.dtype)(x, train)
+            x = ConvBN(c[i], kernel=1, relu=False, dtype=self.dtype, conv_path=self.conv_path)(x, train)
             return upsample_nearest(x, 2 ** (j - i))
         for k in range(i - j):  # higher resolution: chain of stride-2 3x3 convs
             last = k == i - j - 1
-            x = ConvBN(c[i] if last else c[j], stride=2, relu=not last, dtype=self.dtype)(x, train)
+            x = ConvBN(c[i] if last else c[j], stride=2, relu=not last, dtype=self.dtype, conv_path=self.conv_path)(x, train)
         return x
 
 
@@ -148,6 +155,8 @@ class HRNet(nn.Module):
     # side (1: heatmaps at 1/2 of the input); the last emits the maps. "full" has its own two.
     upsample: int = 0
     dtype: jnp.dtype = jnp.float32
+    # 1x1 convs as matmuls (faster gradients on XLA's CPU backend): "auto" on the CPU only.
+    conv_path: ConvPath = "auto"
 
     @nn.compact
     def __call__(self, x: Float[Array, "b h w c"], train: bool = False) -> Float[Array, "b ho wo k"]:
@@ -155,10 +164,10 @@ class HRNet(nn.Module):
             raise ValueError(f"HRNet input {x.shape[1]}x{x.shape[2]} must be a multiple of {INPUT_MULTIPLE}")
         check_upsample(self.head, self.upsample)
         x = x.astype(self.dtype)
-        x = ConvBN(self.stem_channels, stride=2, dtype=self.dtype)(x, train)
-        x = ConvBN(self.stem_channels, stride=2, dtype=self.dtype)(x, train)
+        x = ConvBN(self.stem_channels, stride=2, dtype=self.dtype, conv_path=self.conv_path)(x, train)
+        x = ConvBN(self.stem_channels, stride=2, dtype=self.dtype, conv_path=self.conv_path)(x, train)
         for _ in range(self.stage1_blocks):
-            x = Bottleneck(self.stage1_planes, dtype=self.dtype)(x, train)
+            x = Bottleneck(self.stage1_planes, dtype=self.dtype, conv_path=self.conv_path)(x, train)
         xs = [x]
         n_stages = len(self.stage_modules)
         for s, (modules, blocks) in enumerate(zip(self.stage_modules, self.stage_blocks)):
@@ -166,11 +175,11 @@ class HRNet(nn.Module):
             xs = self._transition(xs, channels, train)
             for m in range(modules):
                 last = s == n_stages - 1 and m == modules - 1 and self.head != "concat"
-                xs = HRModule(channels, blocks, multi_scale_output=not last, dtype=self.dtype)(xs, train)
+                xs = HRModule(channels, blocks, multi_scale_output=not last, dtype=self.dtype, conv_path=self.conv_path)(xs, train)
         y = xs[0]
         if self.head == "concat":
             y = jnp.concatenate([y] + [upsample_nearest(x, 2**i) for i, x in enumerate(xs) if i], axis=-1)
-            y = ConvBN(self.head_channels, kernel=1, dtype=self.dtype)(y, train)
+            y = ConvBN(self.head_channels, kernel=1, dtype=self.dtype, conv_path=self.conv_path)(y, train)
         if self.head == "full":
             y = nn.relu(nn.Conv(self.head_channels, (1, 1), dtype=self.dtype)(y))
             y = nn.relu(self._up2(self.head_channels, y))
@@ -189,9 +198,9 @@ class HRNet(nn.Module):
         for i, c in enumerate(channels):
             if i < len(xs):
                 same = xs[i].shape[-1] == c
-                out.append(xs[i] if same else ConvBN(c, dtype=self.dtype)(xs[i], train))
+                out.append(xs[i] if same else ConvBN(c, dtype=self.dtype, conv_path=self.conv_path)(xs[i], train))
             else:
-                out.append(ConvBN(c, stride=2, dtype=self.dtype)(xs[-1], train))
+                out.append(ConvBN(c, stride=2, dtype=self.dtype, conv_path=self.conv_path)(xs[-1], train))
         return out
 
     def _up2(self, features: int, x):

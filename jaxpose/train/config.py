@@ -26,6 +26,9 @@ class ModelConfig:
     # Kernel initialisation: the official N(0, 0.001), or He (faster from scratch on small data).
     init: Literal["official", "he"] = "official"
     dtype: Literal["float32", "bfloat16"] = "float32"
+    # auto: 1x1 convs as matmuls on the CPU backend (their kernel gradients run 1.7-17x faster
+    # there), XLA's own convs elsewhere; xla / cpu force one (jaxpose.models.conv).
+    conv_path: Literal["auto", "xla", "cpu"] = "auto"
 
     def __post_init__(self):
         if not self.stem_channels >= 1:
@@ -108,5 +111,6 @@ class DetectorConfig:
     radius: int = 6  # centre soft-argmax window, heatmap pixels (3 sigma)
 
 
-# Changing these between a run and its resume does not change the trained weights.
-RUNTIME_FIELDS = ("checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop")
+# Changing these between a run and its resume does not change the trained weights (conv_path:
+# the same maths, up to float rounding).
+RUNTIME_FIELDS = ("checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop", "conv_path")

@@ -1,0 +1,79 @@
+"""The CPU convolution path (model.conv_path): the same maths as XLA's convolutions, in the
+values and in every gradient."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import lax
+
+from jaxpose.config import load_config
+from jaxpose.errors import JaxposeInputError
+from jaxpose.models import build_hrnet, hrnet_small, init_variables
+from jaxpose.models.conv import conv_function, cpu_conv_general_dilated, use_cpu_path
+
+DN = ("NHWC", "HWIO", "NHWC")
+
+
+@pytest.mark.parametrize(
+    "kernel, stride, padding",
+    [(1, 1, ((0, 0), (0, 0))), (3, 1, ((1, 1), (1, 1))), (3, 2, ((1, 1), (1, 1))), (1, 2, ((0, 0), (0, 0))), (1, 1, ((1, 1), (1, 1)))],
+)
+def test_cpu_conv_and_its_gradients_equal_xla_conv(kernel, stride, padding):
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(2, 8, 8, 3)))
+    w = jnp.asarray(rng.normal(size=(kernel, kernel, 3, 5)))
+    dn = lax.conv_dimension_numbers(x.shape, w.shape, DN)
+
+    def loss(conv, x, w):
+        y = conv(x, w, (stride, stride), padding, None, (1, 1), dn)
+        return jnp.sum(jnp.sin(y))
+
+    ref = jax.value_and_grad(lambda x, w: loss(lax.conv_general_dilated, x, w), argnums=(0, 1))(x, w)
+    got = jax.value_and_grad(lambda x, w: loss(cpu_conv_general_dilated, x, w), argnums=(0, 1))(x, w)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_only_pointwise_convs_become_matmuls():
+    x, w = jnp.ones((1, 4, 4, 2)), jnp.ones((1, 1, 2, 3))
+    dn = lax.conv_dimension_numbers(x.shape, w.shape, DN)
+    pointwise = jax.make_jaxpr(lambda x, w: cpu_conv_general_dilated(x, w, (1, 1), ((0, 0), (0, 0)), None, None, dn))(x, w)
+    strided = jax.make_jaxpr(lambda x, w: cpu_conv_general_dilated(x, w, (2, 2), ((0, 0), (0, 0)), None, None, dn))(x, w)
+    assert "dot_general" in str(pointwise) and "conv_general_dilated" not in str(pointwise)
+    assert "conv_general_dilated" in str(strided)
+
+
+@pytest.mark.parametrize("path, cpu", [("cpu", True), ("xla", False), ("auto", jax.default_backend() == "cpu")])
+def test_conv_path_setting(path, cpu):
+    assert use_cpu_path(path) is cpu
+    assert conv_function(path) is (cpu_conv_general_dilated if cpu else lax.conv_general_dilated)
+
+
+def test_bad_conv_path_is_an_error_naming_the_field():
+    with pytest.raises(ValueError, match="conv_path 'gpu'"):
+        use_cpu_path("gpu")
+    with pytest.raises(JaxposeInputError, match="conv_path"):
+        load_config(None, ["model.conv_path=gpu"])
+    assert build_hrnet(load_config(None, ["model.conv_path=xla"]).model, 3).conv_path == "xla"
+
+
+@pytest.mark.parametrize("head", ["quarter", "concat"])
+def test_hrnet_train_gradients_equal_on_both_paths(head):
+    """Loss, parameter gradients and BN statistics of a train-mode step, float64."""
+    x = jnp.asarray(np.random.default_rng(1).uniform(size=(2, 64, 64, 1)))
+    models = {p: hrnet_small(n_out=3, width=8, head=head, dtype=jnp.float64, conv_path=p) for p in ("xla", "cpu")}
+    variables = jax.tree.map(lambda v: v.astype(jnp.float64), init_variables(models["xla"], x.shape, seed=0, scheme="he"))
+
+    def step(model):
+        def loss(params):
+            out, upd = model.apply({**variables, "params": params}, x, train=True, mutable=["batch_stats"])
+            return jnp.mean(jnp.tanh(out) ** 2), upd["batch_stats"]
+
+        return jax.value_and_grad(loss, has_aux=True)(variables["params"])
+
+    (l_xla, bs_xla), g_xla = step(models["xla"])
+    (l_cpu, bs_cpu), g_cpu = step(models["cpu"])
+    np.testing.assert_allclose(l_cpu, l_xla, rtol=1e-12)
+    for a, b in zip(jax.tree.leaves((g_cpu, bs_cpu)), jax.tree.leaves((g_xla, bs_xla))):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
