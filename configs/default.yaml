@@ -33,7 +33,7 @@ model:
   upsample: 0
   init: official
   dtype: float32
-  conv_path: auto
+  conv_path: xla
 heatmaps:
   input_size: 768
   margin: 1.25
@@ -64,7 +64,7 @@ detector:
     upsample: 0
     init: official
     dtype: float32
-    conv_path: auto
+    conv_path: xla
   train:
     seed: 0
     fold: 1

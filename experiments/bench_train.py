@@ -281,7 +281,8 @@ def main(argv: list[str] | None = None) -> dict:
         "--cases", default=",".join(CASES), help=f"comma-separated cases of --against-torch, of {','.join(CASES)}"
     )
     p.add_argument(
-        "--conv-paths", default="auto", help="--train-step: comma-separated model.conv_path values, timed interleaved"
+        "--conv-paths", default=None,
+        help="--train-step: comma-separated model.conv_path values, timed interleaved (default: the config's)",
     )
     p.add_argument("--compile-only", action="store_true", help="--against-torch: only flax's compile times")
     p.add_argument("--torch-threads", type=int, default=2, help="torch.set_num_threads for --against-torch")
@@ -304,7 +305,7 @@ def main(argv: list[str] | None = None) -> dict:
     elif args.params_only:
         report = {"params": landmark_params()}
     elif args.train_step:
-        paths = [c for c in args.conv_paths.split(",") if c]
+        paths = [c for c in (args.conv_paths or cfg.model.conv_path).split(",") if c]
         if not paths or set(paths) - set(CONV_PATHS):
             raise JaxposeInputError(f"--conv-paths {args.conv_paths!r}: expected some of {list(CONV_PATHS)}")
         report = {"devices": [str(d) for d in jax.devices()], **train_steps_images_per_s(cfg, paths, args.iters, args.repeats)}

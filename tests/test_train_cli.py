@@ -62,8 +62,8 @@ def test_bench_train_step_times_both_nets_of_the_config(tmp_path, capsys):
     )
     report = bench_train.main(["--train-step", "--config", str(cfg), "--iters", "1", "--repeats", "2"])
     for net in ("landmark_net", "detector"):
-        r, timed = report[net], report[net]["auto"]
-        assert (r["batch"], r["input"], len(timed["runs"]), r["ratio_auto"]) == (2, 64, 2, 1.0)
+        r, timed = report[net], report[net]["xla"]  # the config's (default) conv_path
+        assert (r["batch"], r["input"], len(timed["runs"]), r["ratio_xla"]) == (2, 64, 2, 1.0)
         assert timed["images_per_s"] > 0 and min(timed["runs"]) <= timed["images_per_s"] <= max(timed["runs"])
     assert json.loads(capsys.readouterr().out) == report
 

@@ -6,7 +6,9 @@ layout transposes, 0.7-4 GFLOP/s (one bottleneck 1x1 kernel gradient alone took 
 the ~2 s step under load). A 1x1, stride-1 convolution is a matmul over the channels; as
 ``einsum`` its kernel gradient is a dot contracting batch and pixels, 1.7-17x faster in
 isolation. The maths is the same; only XLA's formulation differs. Other convolutions keep
-XLA's own (3x3 kernel gradients as sums of shifted matmuls were 1.2-14x slower).
+XLA's own (3x3 kernel gradients as sums of shifted matmuls were 1.2-14x slower). In whole
+train steps the gain did not show (0.82x / 0.88x, see ModelConfig.conv_path), so XLA's own
+convolutions stay the default.
 """
 
 from __future__ import annotations

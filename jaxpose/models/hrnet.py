@@ -48,7 +48,7 @@ class ConvBN(nn.Module):
     stride: int = 1
     relu: bool = True
     dtype: jnp.dtype = jnp.float32
-    conv_path: ConvPath = "auto"  # see jaxpose.models.conv
+    conv_path: ConvPath = "xla"  # see jaxpose.models.conv
 
     @nn.compact
     def __call__(self, x: Float[Array, "b h w c"], train: bool) -> Float[Array, "b h2 w2 f"]:
@@ -70,7 +70,7 @@ class ConvBN(nn.Module):
 class BasicBlock(nn.Module):
     features: int
     dtype: jnp.dtype = jnp.float32
-    conv_path: ConvPath = "auto"
+    conv_path: ConvPath = "xla"
 
     @nn.compact
     def __call__(self, x, train: bool):
@@ -84,7 +84,7 @@ class BasicBlock(nn.Module):
 class Bottleneck(nn.Module):
     planes: int
     dtype: jnp.dtype = jnp.float32
-    conv_path: ConvPath = "auto"
+    conv_path: ConvPath = "xla"
 
     @nn.compact
     def __call__(self, x, train: bool):
@@ -108,7 +108,7 @@ class HRModule(nn.Module):
     blocks: int
     multi_scale_output: bool = True
     dtype: jnp.dtype = jnp.float32
-    conv_path: ConvPath = "auto"
+    conv_path: ConvPath = "xla"
 
     @nn.compact
     def __call__(self, xs: list, train: bool) -> list:
@@ -155,8 +155,8 @@ class HRNet(nn.Module):
     # side (1: heatmaps at 1/2 of the input); the last emits the maps. "full" has its own two.
     upsample: int = 0
     dtype: jnp.dtype = jnp.float32
-    # 1x1 convs as matmuls (faster gradients on XLA's CPU backend): "auto" on the CPU only.
-    conv_path: ConvPath = "auto"
+    # 1x1 convs as matmuls (jaxpose.models.conv); see ModelConfig.conv_path.
+    conv_path: ConvPath = "xla"
 
     @nn.compact
     def __call__(self, x: Float[Array, "b h w c"], train: bool = False) -> Float[Array, "b ho wo k"]:

@@ -26,9 +26,11 @@ class ModelConfig:
     # Kernel initialisation: the official N(0, 0.001), or He (faster from scratch on small data).
     init: Literal["official", "he"] = "official"
     dtype: Literal["float32", "bfloat16"] = "float32"
-    # auto: 1x1 convs as matmuls on the CPU backend (their kernel gradients run 1.7-17x faster
-    # there), XLA's own convs elsewhere; xla / cpu force one (jaxpose.models.conv).
-    conv_path: Literal["auto", "xla", "cpu"] = "auto"
+    # cpu: 1x1 convs as matmuls (their kernel gradients alone run 1.7-17x faster on XLA's CPU
+    # backend); auto: cpu on the CPU backend only; xla: XLA's own convs. xla stays the default:
+    # whole train steps measured 0.82x (landmark net) / 0.88x (detector) with cpu, interleaved
+    # (bench_train --train-step --conv-paths xla,cpu, quick config, load ~18: noisy).
+    conv_path: Literal["auto", "xla", "cpu"] = "xla"
 
     def __post_init__(self):
         if not self.stem_channels >= 1:
