@@ -33,6 +33,7 @@ model:
   upsample: 0
   init: official
   dtype: float32
+  conv_path: xla
 heatmaps:
   input_size: 768
   margin: 1.25
@@ -65,6 +66,7 @@ detector:
     upsample: 0
     init: official
     dtype: float32
+    conv_path: xla
   train:
     seed: 0
     fold: 1
