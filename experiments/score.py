@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+import jax
 import numpy as np
 
 from experiments.cli import run_and_report
@@ -40,6 +41,7 @@ def main(argv=None) -> int:
     parser.add_argument("--gt", required=True, help="label JSON (train.json format: filename, q_vbs2tango, r_Vo2To_vbs_true)")
     parser.add_argument("--pred", required=True, help="submission CSV: filename,q0,q1,q2,q3,x,y,z per row, no header")
     args = parser.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)  # scores to the digits the other commands report
     return run_and_report(lambda: score(args.gt, args.pred))
 
 

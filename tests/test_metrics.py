@@ -1,6 +1,9 @@
 """Scores on hand-computed cases, and the submission CSV through the scorer."""
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -111,7 +114,7 @@ def _labels(path, names, q, t):
     ]))
 
 
-def test_csv_round_trip_through_scorer(tmp_path, capsys):
+def test_csv_round_trip_through_scorer(tmp_path):
     rng = np.random.default_rng(1)
     names = [f"img{i:06d}.jpg" for i in range(1, 6)]
     q_gt = rng.normal(size=(5, 4))
@@ -129,8 +132,11 @@ def test_csv_round_trip_through_scorer(tmp_path, capsys):
                      np.vstack([q_rows, ID]), np.vstack([t_est[order], [0, 0, 1.0]]))
     back = read_submission(tmp_path / "sub.csv")
     np.testing.assert_allclose(back[names[1]][1], t_est[1], rtol=1e-15)
-    assert score_cli.main(["--gt", str(tmp_path / "gt.json"), "--pred", str(tmp_path / "sub.csv")]) == 0
-    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    # The command as a user runs it (the tests' float64 default is not set there).
+    run = subprocess.run([sys.executable, "-m", "experiments.score", "--gt", str(tmp_path / "gt.json"),
+                          "--pred", str(tmp_path / "sub.csv")], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).parents[1])
+    out = json.loads(run.stdout.strip().splitlines()[-1])
     expected = pose_report(q_gt, t_gt, q_est, t_est)
     assert out["S"] == pytest.approx(expected["S"], rel=1e-12)
     assert out["n_images"] == 5 and out["n_unscored_rows"] == 1
