@@ -60,12 +60,14 @@ def test_counter_sees_each_new_compilation_once():
     stats = compilation.count_compilations()
     f, name = jax.jit(_counted_fn), "jit(_counted_fn)"
     x7, x8 = np.ones(7), np.ones(8)  # NumPy inputs: nothing else compiles
+    # Other threads of the process (an earlier test's checkpoint writer, say) may compile
+    # meanwhile: the total grows by at least this function's compilations.
     before = stats.compiles
     f(x7)
     f(x7)
-    assert (stats.compiles, stats.per_function[name]) == (before + 1, 1)
+    assert stats.per_function[name] == 1 and stats.compiles >= before + 1
     f(x8)  # a new shape compiles again
-    assert (stats.compiles, stats.per_function[name]) == (before + 2, 2)
+    assert stats.per_function[name] == 2 and stats.compiles >= before + 2
     assert f"{name} x2" in stats.summary()
 
 

@@ -280,12 +280,12 @@ def value_and_grad(mode, grad_problem):
 
 # The unrolled mode's compilation takes minutes here: it and test_pose_lmpe's unrolled LMPE
 # gradient check are marked slow (pytest -m slow).
-OPEN = pytest.mark.xfail(reason="issue 15 open: the shared inputs' gradient is off (points3d: 5e-2 relative, "
-                        "measured once); K and delta_min not yet measured", strict=False)
+# points3d's gradient is 5e-2 relative off at the defaults (issue 15, open): a known failure,
+# strict so that a fix shows. K and delta_min pass.
+OPEN = pytest.mark.xfail(reason="issue 15 open: the implicit adjoint's points3d gradient is 5e-2 relative off", strict=True)
 
 
-@pytest.mark.parametrize("name", ["points2d", pytest.param("points3d", marks=OPEN), pytest.param("K", marks=OPEN),
-                                  pytest.param("delta_min", marks=OPEN)])
+@pytest.mark.parametrize("name", ["points2d", pytest.param("points3d", marks=OPEN), "K", "delta_min"])
 @pytest.mark.parametrize("mode", ["implicit", pytest.param("unrolled", marks=pytest.mark.slow)])
 def test_gradients_match_finite_differences_at_the_defaults(grad_problem, mode, name):
     """Issue 15: the final round is polished to its optimum, so the implicit adjoint's

@@ -50,7 +50,8 @@ def test_sharded_equals_one_device(runs, devices):
     one, many = runs[1], runs[devices]
     assert {k: v.shape for k, v in many.items()} == {k: v.shape for k, v in one.items()}
     np.testing.assert_array_equal(many["inliers"], one["inliers"])
-    np.testing.assert_array_equal(many["converged"], one["converged"])
+    np.testing.assert_array_equal(many["lm_converged"], one["lm_converged"])
+    np.testing.assert_array_equal(many["valid"], one["valid"])
     # Not bit-equal: XLA's code for another batch shape rounds differently (on one device, a
     # batch's first images refined alone differ by ~1e-10 as well).
     for key in ("q", "t", "pose_std"):
