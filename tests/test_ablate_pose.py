@@ -108,7 +108,8 @@ def test_tuned_schedule_gradient_is_finite_and_nonzero(fold):
     f = make_fold(B, seed=5, outlier_rate=0.25, noise_px=1.0, range_m=(4.0, 8.0))
     q0, t0 = perturbed(f["q_gt"], f["t_gt"], seed=2)
     result = tune_schedule(f["points2d"], TANGO_LANDMARKS, Camera.speed(), q0, t0, f["confidence"], f["q_gt"],
-                           f["t_gt"], config=POSE, steps=1, lr=0.05, softness_px=8.0, progress=False)
+                           f["t_gt"], config=dataclasses.replace(POSE, polish_steps=0), steps=1, lr=0.05,
+                           softness_px=8.0, progress=False)  # the unrolled adjoint needs no polish: half the compile
     grad = np.asarray(result.history[0]["grad"])
     assert grad.shape == (len(TUNED_FIELDS),) and np.all(np.isfinite(grad))
     assert np.all(grad != 0), dict(zip(TUNED_FIELDS, grad))

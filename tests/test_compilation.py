@@ -52,23 +52,30 @@ def test_flags_choose_the_folder_or_turn_the_cache_off(tmp_path, monkeypatch):
         _parse(["--compile-cache", "x", "--no-compile-cache"])
 
 
-def _counted_fn(x):
-    return jnp.sin(x) * 3.0 + 1.0
+COUNTER_SCRIPT = """
+import json
+import jax, jax.numpy as jnp, numpy as np
+from jaxpose import compilation
+stats = compilation.count_compilations()
+f, name = jax.jit(lambda x: jnp.sin(x) * 2.0), "jit(<lambda>)"
+x7, x8 = np.ones(7), np.ones(8)  # NumPy inputs: nothing else compiles
+before = stats.compiles
+f(x7); f(x7)
+first = (stats.compiles - before, stats.per_function.get(name, 0))
+f(x8)  # a new shape compiles again
+print(json.dumps({"first": first, "second": (stats.compiles - before, stats.per_function.get(name, 0)),
+                  "summary": stats.summary()}))
+"""
 
 
 def test_counter_sees_each_new_compilation_once():
-    stats = compilation.count_compilations()
-    f, name = jax.jit(_counted_fn), "jit(_counted_fn)"
-    x7, x8 = np.ones(7), np.ones(8)  # NumPy inputs: nothing else compiles
-    # Other threads of the process (an earlier test's checkpoint writer, say) may compile
-    # meanwhile: the total grows by at least this function's compilations.
-    before = stats.compiles
-    f(x7)
-    f(x7)
-    assert stats.per_function[name] == 1 and stats.compiles >= before + 1
-    f(x8)  # a new shape compiles again
-    assert stats.per_function[name] == 2 and stats.compiles >= before + 2
-    assert f"{name} x2" in stats.summary()
+    # In a fresh process: the counter is process-wide, and the suite's other tests in the same
+    # worker (threads, listeners) would make its totals theirs too.
+    env = {**os.environ, "JAXPOSE_COMPILE_CACHE": "off"}
+    out = subprocess.run([sys.executable, "-c", COUNTER_SCRIPT], cwd=ROOT, env=env, check=True, capture_output=True, text=True)
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert report["first"] == [1, 1] and report["second"] == [2, 2], report
+    assert "jit(<lambda>) x2" in report["summary"]
 
 
 SCRIPT = """

@@ -285,7 +285,13 @@ def value_and_grad(mode, grad_problem):
 OPEN = pytest.mark.xfail(reason="issue 15 open: the implicit adjoint's points3d gradient is 5e-2 relative off", strict=True)
 
 
-@pytest.mark.parametrize("name", ["points2d", pytest.param("points3d", marks=OPEN), "K", "delta_min"])
+# points2d covers the implicit adjoint at the defaults in the default run; the shared inputs
+# (each a separate compilation of the whole derivative) run with pytest -m slow.
+SLOW = pytest.mark.slow
+
+
+@pytest.mark.parametrize("name", ["points2d", pytest.param("points3d", marks=[OPEN, SLOW]),
+                                  pytest.param("K", marks=SLOW), pytest.param("delta_min", marks=SLOW)])
 @pytest.mark.parametrize("mode", ["implicit", pytest.param("unrolled", marks=pytest.mark.slow)])
 def test_gradients_match_finite_differences_at_the_defaults(grad_problem, mode, name):
     """Issue 15: the final round is polished to its optimum, so the implicit adjoint's

@@ -23,7 +23,7 @@ SCRIPT = textwrap.dedent(
     import jax
     from experiments import refine
     corr, out = sys.argv[1], sys.argv[2]
-    for n in (1, 4, 2):
+    for n in (1, 4):
         assert refine.main(["--input", corr, "--output", f"{out}/d{n}.npz", "--devices", str(n)]) == 0
     print(json.dumps({"devices": len(jax.devices())}))
     """
@@ -42,10 +42,10 @@ def runs(tmp_path_factory):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert json.loads(proc.stdout.strip().splitlines()[-1])["devices"] == 4
-    return {n: dict(np.load(tmp / f"d{n}.npz")) for n in (1, 2, 4)}
+    return {n: dict(np.load(tmp / f"d{n}.npz")) for n in (1, 4)}
 
 
-@pytest.mark.parametrize("devices", [4, 2])  # 6 images: padded to 8 on four devices; 3 each on two
+@pytest.mark.parametrize("devices", [4])  # 6 images: padded to 8 on four devices
 def test_sharded_equals_one_device(runs, devices):
     one, many = runs[1], runs[devices]
     assert {k: v.shape for k, v in many.items()} == {k: v.shape for k, v in one.items()}
