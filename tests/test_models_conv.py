@@ -58,8 +58,10 @@ def test_bad_conv_path_is_an_error_naming_the_field():
     assert build_hrnet(load_config(None, ["model.conv_path=xla"]).model, 3).conv_path == "xla"
 
 
-# The concat head covers the same convs as the quarter one (the slow run has both).
-@pytest.mark.parametrize("head", [pytest.param("quarter", marks=pytest.mark.slow), "concat"])
+# A whole train step on both paths (a minute of compiles): -m slow. The default run checks the
+# cpu path layer by layer above (values and gradients against XLA's convs).
+@pytest.mark.slow
+@pytest.mark.parametrize("head", ["quarter", "concat"])
 def test_hrnet_train_gradients_equal_on_both_paths(head):
     """Loss, parameter gradients and BN statistics of a train-mode step, float64."""
     x = jnp.asarray(np.random.default_rng(1).uniform(size=(2, 64, 64, 1)))
