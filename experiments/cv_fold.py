@@ -166,19 +166,24 @@ def _landmark_error(truth: Truth, held: np.ndarray, uv: np.ndarray, valid: np.nd
     return {"err_px_mean": err["mean_px"], "err_px_median": err["median_px"]}
 
 
+def initial_poses(cfg: Config, camera, points: np.ndarray, uv: np.ndarray, conf: np.ndarray, boxes: np.ndarray):
+    """(RANSAC's PnPInit, the chosen points' confidences (B, N), the depth range (B, 2)):
+    RANSAC on the landmarks, (B, N, 2), or their candidates, (B, N, C, 2), within the depth
+    range that the detector's boxes imply for the landmark model."""
+    depth = box_depth_range(boxes, points, camera.K, cfg.landmarks.margin, cfg.pose.ransac_depth_slack,
+                            image_size=(camera.width, camera.height))
+    init = ransac_pnp(uv, points, camera.K, camera.dist, conf, cfg.pose, depth_range=depth)
+    chosen_conf = np.take_along_axis(conf, init.choice[..., None], axis=-1)[..., 0] if uv.ndim == 4 else conf
+    return init, chosen_conf, depth
+
+
 def stage_init(cfg, ds, points, run_dir: Path) -> dict:
-    """RANSAC on the landmarks (or their candidates), within the depth range that the
-    detector's box implies for the landmark model."""
     with np.load(run_dir / "landmarks_pred.npz") as f:
         key = "candidates_" if "candidates_uv" in f else ""
         uv, conf = f[key + "uv"], f[key + "confidence"]
     with np.load(run_dir / "boxes.npz") as f:
         boxes = f["boxes"]
-    cam = ds.camera
-    depth = box_depth_range(boxes, points, cam.K, cfg.landmarks.margin, cfg.pose.ransac_depth_slack,
-                            image_size=(cam.width, cam.height))
-    init = ransac_pnp(uv, points, cam.K, cam.dist, conf, cfg.pose, depth_range=depth)
-    chosen_conf = np.take_along_axis(conf, init.choice[..., None], axis=-1)[..., 0] if key else conf
+    init, chosen_conf, depth = initial_poses(cfg, ds.camera, points, uv, conf, boxes)
     atomic_write(run_dir / "init.npz", lambda p: np.savez(
         p, q=init.q, t=init.t, valid=init.valid, stage=init.stage, inliers=init.inliers, choice=init.choice,
         points2d=init.points2d, confidence=chosen_conf, depth_range=depth,

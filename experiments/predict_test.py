@@ -31,7 +31,7 @@ from jaxpose.errors import JaxposeInputError
 from jaxpose.io import atomic_write_json
 from jaxpose.landmarks import read_landmarks
 from jaxpose.metrics import write_submission
-from jaxpose.pose import ransac_pnp, salmpe
+from jaxpose.pose import salmpe
 from jaxpose.train.ensemble import stack_variables
 from jaxpose.train.loop import train
 from jaxpose.train.tasks import Truth, detector_task, landmark_task, predict_all, predict_landmarks
@@ -82,10 +82,13 @@ def predict_split(cfg: Config, ds, points, det_vars, lm_vars) -> dict:
     blank = no_labels(len(ds), len(points), ds.camera)
     det = cfg.detector.train
     boxes, _, box_ok = predict_all(detector_task(ds, cfg, blank), cfg, det_vars, idx, det.batch_size, det.workers, True)
-    uv, conf, ok = predict_landmarks(ds, points, cfg, dataclasses.replace(blank, boxes=boxes), lm_vars, idx, boxes, True)
-    init = ransac_pnp(uv, points, ds.camera.K, ds.camera.dist, conf, cfg.pose)
-    res = salmpe(jnp.asarray(uv), jnp.asarray(points), ds.camera, jnp.asarray(init.q), jnp.asarray(init.t),
-                 jnp.asarray(conf), config=cfg.pose)
+    uv, conf, ok = predict_landmarks(ds, points, cfg, dataclasses.replace(blank, boxes=boxes), lm_vars, idx, boxes, True,
+                                     candidates=cfg.heatmaps.candidates > 1)
+    # As in the cv_fold run: RANSAC on the candidates within the boxes' depth range, then
+    # SA-LMPE on the points RANSAC chose.
+    init, chosen_conf, _ = cv_fold.initial_poses(cfg, ds.camera, points, uv, conf, boxes)
+    res = salmpe(jnp.asarray(init.points2d), jnp.asarray(points), ds.camera, jnp.asarray(init.q), jnp.asarray(init.t),
+                 jnp.asarray(chosen_conf), config=cfg.pose)
     return {"q": np.asarray(res.q), "t": np.asarray(res.t), "readable": ok & box_ok, "valid": np.asarray(res.valid)}
 
 
