@@ -41,6 +41,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="std. dev. of the simulated hand clicks in landmarks_2d.json, in full-resolution (1920x1200) pixels, "
         "as a person would click real SPEED images; scaled with the images",
     )
+    p.add_argument(
+        "--workers", type=int, default=0, help="rendering processes (0: one per CPU core for 200 images or more); the images do not depend on it"
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return cli.parse_args(p, argv)
 
@@ -56,6 +59,7 @@ def main(argv: list[str] | None = None) -> int:
             test_fraction=args.test_fraction,
             click_sigma_px=args.click_sigma,
             progress=not args.no_progress,
+            workers=args.workers,
         )
     )
 

@@ -100,7 +100,7 @@ def test_camera_json_is_the_scaled_speed_camera(dataset):
 def test_deterministic_for_a_seed(dataset, tmp_path):
     out, _ = dataset
     again = tmp_path / "again"
-    write_dataset(again, **ARGS)
+    write_dataset(again, **ARGS, workers=2)  # rendered in two processes: the same bytes
     assert (again / "train.json").read_bytes() == (out / "train.json").read_bytes()
     assert (again / "landmarks_2d.json").read_bytes() == (out / "landmarks_2d.json").read_bytes()
     for split in ("train", "test"):
@@ -208,6 +208,13 @@ def test_mismatched_arguments_are_refused(dataset, change, key):
     out, _ = dataset
     with pytest.raises(JaxposeInputError, match=rf"made with {key}="):
         write_dataset(out, **{**ARGS, **change})
+
+
+@pytest.mark.parametrize("bad, match", [({"scale": 0.0}, "scale"), ({"seed": -1}, "seed"), ({"workers": -1}, "workers")])
+def test_bad_arguments_are_named(tmp_path, bad, match):
+    with pytest.raises(JaxposeInputError, match=match):
+        write_dataset(tmp_path, **{**ARGS, **bad})
+    assert not any(tmp_path.iterdir())  # refused before anything is written
 
 
 def test_images_without_meta_are_refused(tmp_path):

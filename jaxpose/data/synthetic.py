@@ -21,6 +21,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import multiprocessing
+import os
 import time
 from pathlib import Path
 
@@ -66,6 +68,7 @@ SOLAR_CELLS = 8  # cells along each panel edge
 SOLAR_GAP_M = 0.006
 N_EARTH_TEXTURES = 4
 MAX_EARTH_TEXTURE_PX = 2048
+AUTO_WORKERS_MIN_IMAGES = 200
 
 # Per material (MATERIAL_BODY, _SOLAR, _PANEL, _ANTENNA): albedo, specular weight, shininess.
 _ALBEDO = np.array([0.75, 0.4, 0.55, 0.8])
@@ -476,24 +479,46 @@ def _split_sizes(n: int, test_fraction: float) -> tuple[int, int]:
     return n_train, n_test
 
 
+# One generator per worker process, built once by the pool's initializer.
+_WORKER_GENERATOR: SyntheticGenerator | None = None
+
+
+def _init_worker(seed: int, scale: float, n_train: int) -> None:
+    global _WORKER_GENERATOR
+    cv2.setNumThreads(1)  # the processes are the parallelism
+    _WORKER_GENERATOR = SyntheticGenerator(seed, scale, n_train)
+
+
+def _render_jpeg(job: tuple[str, int]) -> bytes:
+    split, index = job
+    return _encode_jpeg(_WORKER_GENERATOR.render(_WORKER_GENERATOR.scene(split, index)))
+
+
 def _write_split(
-    gen: SyntheticGenerator, folder: Path, split: str, first_number: int, count: int, bar: tqdm
+    gen: SyntheticGenerator, folder: Path, split: str, first_number: int, count: int, bar: tqdm, pool
 ) -> tuple[list[dict], int]:
-    """Labels of one split, rendering only the images not on disk yet (same seed, same image)."""
+    """Labels of one split, rendering only the images not on disk yet (same seed, same image),
+    in ``pool``'s processes when one is given; the images are written here, in order."""
     folder.mkdir(parents=True, exist_ok=True)
     for stale in folder.glob(".*.tmp.jpg"):  # left by a killed run
         stale.unlink()
-    labels, rendered = [], 0
+    labels, missing = [], []
     for index in range(count):
         filename = f"img{first_number + index:06d}.jpg"
-        scene = gen.scene(split, index)
-        labels.append(_label(filename, scene))
-        if not (folder / filename).exists():
-            jpg = _encode_jpeg(gen.render(scene))
-            atomic_write(folder / filename, lambda tmp: tmp.write_bytes(jpg))
-            rendered += 1
+        labels.append(_label(filename, gen.scene(split, index)))
+        if (folder / filename).exists():
+            bar.update()
+        else:
+            missing.append(index)
+    jobs = [(split, index) for index in missing]
+    if pool is None:
+        jpegs = (_encode_jpeg(gen.render(gen.scene(split, index))) for index in missing)
+    else:
+        jpegs = pool.imap(_render_jpeg, jobs, chunksize=8)
+    for index, jpg in zip(missing, jpegs):
+        atomic_write(folder / labels[index]["filename"], lambda tmp: tmp.write_bytes(jpg))
         bar.update()
-    return labels, rendered
+    return labels, len(missing)
 
 
 def write_dataset(
@@ -504,11 +529,14 @@ def write_dataset(
     test_fraction: float = 0.2,
     click_sigma_px: float = 1.0,
     progress: bool = True,
+    workers: int = 0,
 ) -> dict:
     """Generate (or finish generating) a synthetic set in the SPEED layout at ``out``.
 
     ``click_sigma_px`` is the hand-click noise of ``landmarks_2d.json`` in full-resolution
-    (1920 x 1200) pixels, like a person annotating real SPEED images.
+    (1920 x 1200) pixels, like a person annotating real SPEED images. ``workers``: rendering
+    processes (0: one per CPU core for sets of at least ``AUTO_WORKERS_MIN_IMAGES``, else 1;
+    1: in this process); every image is the same either way.
 
     Returns a summary: n_train, n_test, n_rendered (images not already on disk),
     images_per_s (of those), out.
@@ -517,6 +545,8 @@ def write_dataset(
         raise JaxposeInputError(f"scale must be in (0, 1], got {scale}")
     if seed < 0 or click_sigma_px < 0:
         raise JaxposeInputError(f"seed and click sigma must be >= 0, got {seed} and {click_sigma_px}")
+    if workers < 0:
+        raise JaxposeInputError(f"workers must be >= 0 (0: one per CPU core), got {workers}")
     n_train, n_test = _split_sizes(n, test_fraction)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -537,9 +567,19 @@ def write_dataset(
     )
     gen = SyntheticGenerator(seed, scale, n_train)
     start = time.perf_counter()
-    with tqdm(total=n, desc="synthetic", unit="img", disable=not progress) as bar:
-        train, rendered_train = _write_split(gen, out / "images" / "train", "train", 1, n_train, bar)
-        test, rendered_test = _write_split(gen, out / "images" / "test", "test", n_train + 1, n_test, bar)
+    if workers == 0:  # a pool costs a second or two to start: worth it for large sets only
+        workers = (os.cpu_count() or 1) if n >= AUTO_WORKERS_MIN_IMAGES else 1
+    # Forked workers would inherit whatever threads the caller runs (JAX's among them).
+    pool = None if workers == 1 else multiprocessing.get_context("spawn").Pool(
+        workers, initializer=_init_worker, initargs=(seed, scale, n_train)
+    )
+    try:
+        with tqdm(total=n, desc="synthetic", unit="img", disable=not progress) as bar:
+            train, rendered_train = _write_split(gen, out / "images" / "train", "train", 1, n_train, bar, pool)
+            test, rendered_test = _write_split(gen, out / "images" / "test", "test", n_train + 1, n_test, bar, pool)
+    finally:
+        if pool is not None:
+            pool.terminate()
     elapsed = time.perf_counter() - start
     rendered = rendered_train + rendered_test
 
