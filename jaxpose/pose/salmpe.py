@@ -159,7 +159,11 @@ def _salmpe_one(points2d, confidence, q0, t0, points3d, K, dist, schedule: Sched
     Rs, ts, keeps, oks, steps = (jnp.concatenate([a, b[None]]) for a, b in zip(early, last))
 
     q = rotmat_to_quat(R)
-    good = solvable & _all_finite(q) & _all_finite(t)
+    # A solve that ran off beyond the plausible depths (a handful of kept points, mostly
+    # mixed up, pulled the model towards a point far away: 8e7 m seen) is no estimate: the
+    # initial pose is returned, flagged.
+    depth_ok = (t[2] >= config.valid_min_depth_m) & (t[2] <= config.valid_max_depth_m)
+    good = solvable & _all_finite(q) & _all_finite(t) & jax.lax.stop_gradient(depth_ok)
     kept = (keep >= 0.5) & good
     final = Problem(z, X, K, dist, kept.astype(X.dtype))
     r, _ = reprojection(R, t, final)
