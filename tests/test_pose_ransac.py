@@ -242,7 +242,14 @@ def test_degenerate_inputs_give_the_failure_pose_and_leave_the_rest_alone(name):
     assert not init.valid[2] and init.stage[2] == FAILED and not init.inliers[2].any()
     assert np.array_equal(init.q[2], [1, 0, 0, 0])
     middle = np.sqrt(np.prod(cfg.ransac_depth_range_m))
-    assert np.allclose(init.t[2], [0, 0, middle])
+    assert np.isclose(init.t[2, 2], middle)
+    # On the ray through the median landmark, clipped to an image's width beyond the frame.
+    finite = np.all(np.isfinite(z[2]), -1)
+    centre = np.median(z[2][finite], axis=0) if finite.any() else SPEED_K[:2, 2]
+    centre = np.clip(centre, -SPEED_K[:2, 2], 3 * SPEED_K[:2, 2])
+    expected = np.linalg.solve(SPEED_K, [*centre, 1.0]) * middle
+    np.testing.assert_allclose(init.t[2], expected, rtol=1e-12)
+    assert np.linalg.norm(init.t[2]) < 2 * middle  # 1e30-px points give no far-off ray
     assert all(np.all(np.isfinite(a)) for a in (init.q, init.t))
     clean = np.delete(np.arange(5), 2)
     alone = ransac_pnp(z[clean], TANGO_LANDMARKS, SPEED_K, None, conf[clean], cfg)

@@ -22,14 +22,15 @@ ransac_reproj_px). A stage
 whose pose is invalid only for too few inliers or a large RMS keeps that pose (valid=False)
 if no stage gives a valid one; where none gives even that (degenerate input: coincident or
 collinear points, < 4 inliers, a pose out of range or behind the camera, no finite pose),
-the image gets the failure pose: identity, t on the optical axis at the range's geometric
-middle, stage FAILED.
+the image gets the failure pose: identity, t at the range's geometric middle on the ray through
+the median of its finite landmarks (the optical axis if none), stage FAILED.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
+import warnings
 from typing import NamedTuple
 
 import cv2
@@ -145,11 +146,25 @@ def _depth_ranges(B: int, depth_range, config: RefineConfig) -> np.ndarray:
     return out
 
 
-def _failure_depth(ranges: np.ndarray, config: RefineConfig) -> np.ndarray:
-    """The range's geometric middle (depth ranges span decades), within the valid depths."""
+def _failure_translation(ranges: np.ndarray, z: np.ndarray, K: np.ndarray, config: RefineConfig) -> np.ndarray:
+    """(B, 3): depth at the range's geometric middle (depth ranges span decades), within the
+    valid depths, on the ray through the median of each image's finite points z (B, N, 2):
+    wherever the landmarks are mixed up, their median is near the object (clipped to an image's
+    width beyond the frame)."""
     lo = np.clip(ranges[:, 0], config.valid_min_depth_m, config.valid_max_depth_m)
     hi = np.clip(ranges[:, 1], config.valid_min_depth_m, config.valid_max_depth_m)
-    return np.sqrt(lo * np.maximum(hi, lo))
+    depth = np.sqrt(lo * np.maximum(hi, lo))
+    centre = np.tile(K[:2, 2], (len(z), 1))
+    seen = np.all(np.isfinite(z), -1).any(-1)
+    if seen.any():
+        with warnings.catch_warnings():  # all-NaN rows are the unseen ones, replaced below
+            warnings.simplefilter("ignore", RuntimeWarning)
+            centre[seen] = np.nanmedian(np.where(np.isfinite(z[seen]), z[seen], np.nan), axis=1)
+    # Within an image's width of the frame (the principal point is near its middle): points
+    # of 1e30 px give no sane ray.
+    centre = np.clip(centre, -K[:2, 2], 3 * K[:2, 2])
+    rays = np.linalg.solve(K, np.concatenate([centre, np.ones((len(z), 1))], axis=1).T).T
+    return depth[:, None] * rays / rays[:, 2:]
 
 
 # --- hypotheses and scores ----------------------------------------------------------------
@@ -355,8 +370,7 @@ def ransac_pnp(
     sets = _minimal_sets(X, C)
 
     q = np.tile([1.0, 0.0, 0.0, 0.0], (B, 1))
-    t = np.zeros((B, 3))
-    t[:, 2] = _failure_depth(ranges, config)
+    t = _failure_translation(ranges, zc[:, :, 0], K, config)
     valid = np.zeros(B, bool)
     stage = np.full(B, FAILED)
     inliers = np.zeros((B, N), bool)
