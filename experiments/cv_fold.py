@@ -52,6 +52,7 @@ from jaxpose.io import atomic_write, atomic_write_json, atomic_write_text
 from jaxpose.landmarks import landmark_boxes, read_annotations, read_landmarks
 from jaxpose.metrics import iou_report, pose_report
 from jaxpose.pose import ransac_pnp, salmpe
+from jaxpose.pose.ransac import PnPInit
 from jaxpose.pose.depth_prior import box_depth_range
 from jaxpose.report import figures, tables
 from jaxpose.stages import StageRunner
@@ -192,10 +193,12 @@ def stage_init(cfg, ds, points, run_dir: Path) -> dict:
 
 
 def stage_refine(cfg, ds, points, run_dir: Path) -> dict:
-    # The landmarks RANSAC chose (one candidate each), from their initial pose.
+    # The landmarks RANSAC chose (one candidate each; pose.refine_from_inliers: its consensus
+    # set), from their initial pose.
     with np.load(run_dir / "init.npz") as f:
-        q0, t0, uv, conf = f["q"], f["t"], f["points2d"], f["confidence"]
-    args = (jnp.asarray(uv), jnp.asarray(points), ds.camera, jnp.asarray(q0), jnp.asarray(t0), jnp.asarray(conf))
+        init, conf = PnPInit(**{k: f[k] for k in PnPInit._fields}), f["confidence"]
+    uv = init.refinement_points(cfg.pose)
+    args = (jnp.asarray(uv), jnp.asarray(points), ds.camera, jnp.asarray(init.q), jnp.asarray(init.t), jnp.asarray(conf))
     t_start = time.perf_counter()
     res = jax.block_until_ready(salmpe(*args, config=cfg.pose))
     seconds = time.perf_counter() - t_start

@@ -87,7 +87,7 @@ def predict_split(cfg: Config, ds, points, det_vars, lm_vars) -> dict:
     # As in the cv_fold run: RANSAC on the candidates within the boxes' depth range, then
     # SA-LMPE on the points RANSAC chose.
     init, chosen_conf, _ = cv_fold.initial_poses(cfg, ds.camera, points, uv, conf, boxes)
-    res = salmpe(jnp.asarray(init.points2d), jnp.asarray(points), ds.camera, jnp.asarray(init.q), jnp.asarray(init.t),
+    res = salmpe(jnp.asarray(init.refinement_points(cfg.pose)), jnp.asarray(points), ds.camera, jnp.asarray(init.q), jnp.asarray(init.t),
                  jnp.asarray(chosen_conf), config=cfg.pose)
     return {"q": np.asarray(res.q), "t": np.asarray(res.t), "readable": ok & box_ok, "valid": np.asarray(res.valid)}
 

@@ -105,15 +105,16 @@ def refine_file(input_path: str, output_path: str, config: RefineConfig, devices
         raise JaxposeInputError(f"{input_path}: pose.confidence_gate needs the 'confidence' array")
 
     t0 = time.perf_counter()
+    points2d = corr["points2d"]
     if "q_init" in corr:
         q_init, t_init = corr["q_init"], corr["t_init"]
     else:
         init = ransac_pnp(corr["points2d"], corr["points3d"], corr["K"], None, corr.get("confidence"), config)
-        q_init, t_init = init.q, init.t
+        q_init, t_init, points2d = init.q, init.t, init.refinement_points(config)
     init_s = time.perf_counter() - t0
 
     args = salmpe_args(
-        jnp.asarray(corr["points2d"]),
+        jnp.asarray(points2d),
         jnp.asarray(corr["points3d"]),
         camera,
         jnp.asarray(q_init),

@@ -362,3 +362,20 @@ def test_depth_range_setting_loads_from_the_command_line(text, value):
     from jaxpose.config import load_config
 
     assert load_config(overrides=[f"pose.ransac_depth_range_m={text}"]).pose.ransac_depth_range_m == value
+
+
+@pytest.mark.parametrize("from_inliers", [False, True])
+def test_refinement_points_are_the_consensus_set_of_valid_poses(from_inliers):
+    fold = make_fold(4, seed=8, outlier_rate=0.2)
+    z = fold["points2d"].copy()
+    z[3, 3:] = np.nan  # no valid pose: its points stay as they are
+    init = ransac_pnp(z, TANGO_LANDMARKS, SPEED_K, None, fold["confidence"], RefineConfig())
+    assert init.valid[:3].all() and not init.valid[3] and not init.inliers[:3].all()
+    points = init.refinement_points(RefineConfig(refine_from_inliers=from_inliers))
+    if not from_inliers:
+        assert points is init.points2d
+        return
+    excluded = np.isnan(points).all(-1)
+    np.testing.assert_array_equal(excluded[:3], ~init.inliers[:3])
+    np.testing.assert_array_equal(points[:3][init.inliers[:3]], init.points2d[:3][init.inliers[:3]])
+    np.testing.assert_array_equal(points[3], init.points2d[3])

@@ -190,8 +190,10 @@ def test_bad_input_is_flagged_and_leaves_the_batch_alone(noisy, case):
     if case == "one_1000px_off":  # the landmark is dropped, the pose is as good as the others'
         assert out.valid[0] and not out.inliers[0, 2] and out.inliers[0].sum() == 10
         assert np.degrees(rot[0]) < 0.5 and rel_t[0] < 0.02
-    elif case == "init_1000x_far":  # far outside the depth range, and LM does not come back
-        assert not out.valid[0]
+    elif case == "init_1000x_far":  # far outside the depth range, and LM does not come back:
+        # a solve that ends beyond valid_max_depth_m returns its initial pose
+        assert not out.valid[0] and not out.lm_converged[0] and not out.inliers[0].any()
+        np.testing.assert_allclose(out.t[0], t_init[0])
     else:
         assert not out.valid[0]
     if case in ("one_pixel", "collinear", "three_finite", "all_nan", "init_behind"):
@@ -280,17 +282,12 @@ def value_and_grad(mode, grad_problem):
 
 # The unrolled mode's compilation takes minutes here: it and test_pose_lmpe's unrolled LMPE
 # gradient check are marked slow (pytest -m slow).
-# points3d's gradient is 5e-2 relative off at the defaults (issue 15, open): a known failure,
-# strict so that a fix shows. K and delta_min pass.
-OPEN = pytest.mark.xfail(reason="issue 15 open: the implicit adjoint's points3d gradient is 5e-2 relative off", strict=True)
-
-
 # points2d covers the implicit adjoint at the defaults in the default run; the shared inputs
 # (each a separate compilation of the whole derivative) run with pytest -m slow.
 SLOW = pytest.mark.slow
 
 
-@pytest.mark.parametrize("name", ["points2d", pytest.param("points3d", marks=[OPEN, SLOW]),
+@pytest.mark.parametrize("name", ["points2d", pytest.param("points3d", marks=SLOW),
                                   pytest.param("K", marks=SLOW), pytest.param("delta_min", marks=SLOW)])
 @pytest.mark.parametrize("mode", ["implicit", pytest.param("unrolled", marks=pytest.mark.slow)])
 def test_gradients_match_finite_differences_at_the_defaults(grad_problem, mode, name):
@@ -304,22 +301,30 @@ def test_gradients_match_finite_differences_at_the_defaults(grad_problem, mode, 
     for key, g in grads.items():
         assert np.all(np.isfinite(np.asarray(g))), key
     rng = np.random.default_rng(4)
-    # The solves are exact to ~1e-9 in the pose (measured on these images, one direction each:
-    # central differences agree with the gradient to 3e-5, 6e-6, 6e-7 at h = 1e-2 px, but only
-    # to 5e-3 at 1e-5 px, where that noise dominates), so the steps are as large as keeps the
-    # truncation error small and every mask unchanged.
-    h = {"points2d": 1e-2, "points3d": 1e-4, "K": 1e-1, "delta_min": 1e-2}[name]
+    # The solves are exact to ~1e-9 in the pose, so the steps are as large as keeps that noise
+    # small and every mask unchanged, about 1e-2 px at the image (2e-5 m of a landmark 6 m
+    # away). Central differences at h and h/2 are extrapolated (Richardson) to cancel their
+    # h^2 error, which dominates for the landmarks: points3d's was 9e-3 relative at 1e-4 m,
+    # 4e-4 at 2e-5 m, and the extrapolation's 5e-6. delta_min's gradient is small (3e-3) and
+    # its error is the solves' noise, which the extrapolation amplifies (3e-4 relative, both
+    # adjoints alike): a plain central difference. (Measured on this problem.)
+    h, extrapolate = {"points2d": (1e-2, True), "points3d": (2e-5, True), "K": (1e-1, True),
+                      "delta_min": (1e-2, False)}[name]
     for _ in range(2):
         v = rng.normal(size=np.shape(theta[name]))
         if name == "K":  # fx, fy, cx, cy only
             v = v * np.array([[1, 0, 1], [0, 1, 1], [0, 0, 0]])
         v = jnp.asarray(np.nan_to_num(v * np.isfinite(np.asarray(theta[name]))))
-        (plus, (m_plus, _, _)), _ = f({**theta, name: theta[name] + h * v})
-        (minus, (m_minus, _, _)), _ = f({**theta, name: theta[name] - h * v})
-        # No point changed its inlier status in any round.
-        np.testing.assert_array_equal(m_plus, masks, err_msg=name)
-        np.testing.assert_array_equal(m_minus, masks, err_msg=name)
-        fd = float((plus - minus) / (2 * h))
+
+        def central(step):
+            (plus, (m_plus, _, _)), _ = f({**theta, name: theta[name] + step * v})
+            (minus, (m_minus, _, _)), _ = f({**theta, name: theta[name] - step * v})
+            # No point changed its inlier status in any round.
+            np.testing.assert_array_equal(m_plus, masks, err_msg=name)
+            np.testing.assert_array_equal(m_minus, masks, err_msg=name)
+            return float((plus - minus) / (2 * step))
+
+        fd = (4 * central(h / 2) - central(h)) / 3 if extrapolate else central(h)
         analytic = float(jnp.sum(jnp.where(jnp.isfinite(theta[name]), grads[name], 0.0) * v))
         assert abs(fd) > 1e-6, name  # the direction matters
         np.testing.assert_allclose(analytic, fd, rtol=1e-4, err_msg=name)

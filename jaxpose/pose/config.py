@@ -33,6 +33,11 @@ class RefineConfig:
     # box_depth_range's factor on its bounds (min / slack, max * slack) for the detector's
     # box error (and the first-order treatment of perspective).
     ransac_depth_slack: float = 1.5
+    # SA-LMPE's starting set (H_0). False: every finite landmark, as in the paper. True: where
+    # RANSAC's pose is valid, its consensus set only (the rest excluded from the start): with
+    # many mixed-up landmarks the early, wide rounds let them pull the pose to the flipped
+    # one. (docs/results.md: "2026-12-16 17:50 — more data, longer training, SA-LMPE's start")
+    refine_from_inliers: bool = False
     # Algorithm 1 schedule.
     delta0: float = 5.0
     eps0: float = 50.0

@@ -55,7 +55,7 @@ _SOFT_CHECKS = ("points", "rms", "consensus")
 
 class PnPInit(NamedTuple):
     q: np.ndarray  # (B, 4) scalar-first body -> camera; identity where FAILED
-    t: np.ndarray  # (B, 3) metres; (0, 0, middle of the depth range) where FAILED
+    t: np.ndarray  # (B, 3) metres; the failure translation (module docstring) where FAILED
     valid: np.ndarray  # (B,) bool, see the module docstring
     stage: np.ndarray  # (B,) int, see RANSAC_CONFIDENT ... FAILED
     inliers: np.ndarray  # (B, N) bool: the landmarks the pose was fitted to and judged on
@@ -66,6 +66,14 @@ class PnPInit(NamedTuple):
     def success(self) -> np.ndarray:
         """The former name of ``valid`` (kept for callers)."""
         return self.valid
+
+    def refinement_points(self, config: RefineConfig) -> np.ndarray:
+        """(B, N, 2) SA-LMPE's landmarks from these poses: the chosen candidates; with
+        ``config.refine_from_inliers``, NaN (excluded) outside the consensus set of each
+        valid pose."""
+        if not config.refine_from_inliers:
+            return self.points2d
+        return np.where((self.valid[:, None] & ~self.inliers)[..., None], np.nan, self.points2d)
 
 
 def _rotvec_to_quat(rvec: np.ndarray) -> np.ndarray:
