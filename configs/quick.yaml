@@ -5,11 +5,15 @@ data:
   # Half SPEED's resolution: a satellite at 40 m spans ~50 px instead of ~25, so the landmark
   # net's 128-px crops hold twice the detail for the same training cost (the generator and the
   # loader still keep up: docs/results.md, "2026-12-16 15:25 — resolution, detector, RANSAC").
-  root: data/synthetic_960x600
+  # 6000 images (4000 training images per fold): 800 were memorised (ground-truth boxes, fold 1:
+  # 8% of a net's training landmarks > 15% of the box off, 32% of its held-out ones), 4000 are
+  # not; the generator renders them in about a minute on 2 cores.
+  # (docs/results.md: "2026-12-16 17:50 — more data, longer training, SA-LMPE's start")
+  root: data/synthetic_960x600_n6000
   scale: 1.0
   n_folds: 6
 synthetic:
-  n: 1200
+  n: 6000
   seed: 0
   scale: 0.5
 landmarks:
@@ -67,13 +71,13 @@ heatmaps:
 train:
   seed: 0
   fold: 1
-  # MSE, sigma 3, top-branch head, rotation p 0.3 (the previous quick config), fold 1,
-  # ground-truth boxes: 7.2 px median after 30 epochs (539 s, nothing else running), 8.9 after 20.
-  # (docs/results.md: "10-epoch probes of the loss, head and augmentation", last paragraph)
-  epochs: 27
+  # The net underfits 4000 images: 5 epochs (20,000 samples) gave 5.02 px median on fold 1's
+  # detector boxes, 10 epochs 3.34 px (mean S 0.59 -> 0.44); 7 is what the 20 minutes hold.
+  # (docs/results.md: "2026-12-16 17:50 — more data, longer training, SA-LMPE's start")
+  epochs: 7
   batch_size: 8  # twice the updates per epoch
   lr: 0.002
-  lr_step_epochs: [21, 25]
+  lr_step_epochs: [5.45, 6.45]
   checkpoint_every: 400
   workers: 2
   prefetch: 4
@@ -111,12 +115,12 @@ detector:
   train:
     seed: 0
     fold: 1
-    # Size weight 0.005: IoU 0.578 / 0.669 after 10 epochs, 0.631 / 0.709 after 16 (weight
-    # 0.02: 0.531 / 0.591 and 0.584 / 0.652). (docs/results.md: "Detector probes")
-    epochs: 16
+    # 3 epochs of 4000 images (12,000 samples, as 16 of 800 before): IoU 0.678 / 0.722 on fold 1
+    # (0.672 / 0.738 before). (docs/results.md: "2026-12-16 17:50 — more data, ...")
+    epochs: 3
     batch_size: 16
     lr: 0.002
-    lr_step_epochs: [13]
+    lr_step_epochs: [2.45]
     checkpoint_every: 200
     workers: 2
     prefetch: 4
@@ -128,3 +132,7 @@ pose:
   # median E_R 3.7 -> 2.9 deg (mean 0.688 -> 0.667). (docs/results.md: "2026-12-16 15:25 — resolution,
   # detector, RANSAC"; the same held on runs/quick_up1: "Pose ablations")
   confidence_weighting: true
+  # SA-LMPE from RANSAC's consensus set where its pose is valid (not in the paper): fold 1, on
+  # three runs' predictions, mean S 0.655 -> 0.628, 0.593 -> 0.552, 0.439 -> 0.433.
+  # (docs/results.md: "2026-12-16 17:50 — more data, longer training, SA-LMPE's start")
+  refine_from_inliers: true

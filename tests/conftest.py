@@ -1,10 +1,31 @@
 """Accuracy is checked in float64; tests that check float32 behaviour ask for it explicitly.
-Commands run in-process keep off the user's compilation cache (test_compilation points one at
-a temporary folder)."""
+
+The suite compiles the same computations in many tests and in both xdist workers (the tiny
+nets' train steps, SA-LMPE on the same shapes), so it shares one persistent compilation cache
+per run, in a temporary folder that the run removes at its end: the user's own cache is never
+touched. Commands run in-process and subprocesses find it through $JAXPOSE_COMPILE_CACHE
+(test_compilation points its own tests at other folders)."""
 
 import os
+import shutil
+import tempfile
 
 import jax
 
+from jaxpose import compilation
+
 jax.config.update("jax_enable_x64", True)
-os.environ["JAXPOSE_COMPILE_CACHE"] = "off"
+
+# Made by the process that starts the run (xdist's controller, or the only process); its
+# workers inherit the variable, hence the folder.
+_SHARED = "JAXPOSE_TEST_XLA_CACHE"
+_OWNER = _SHARED not in os.environ
+if _OWNER:
+    os.environ[_SHARED] = tempfile.mkdtemp(prefix="jaxpose-test-xla-")
+os.environ[compilation.ENV] = os.environ[_SHARED]
+compilation.enable_cache(os.environ[_SHARED])
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if _OWNER:
+        shutil.rmtree(os.environ[_SHARED], ignore_errors=True)

@@ -39,6 +39,7 @@ def _parse(argv):
 
 def test_flags_choose_the_folder_or_turn_the_cache_off(tmp_path, monkeypatch):
     monkeypatch.setenv(compilation.ENV, str(tmp_path / "from_env"))
+    suite_cache = jax.config.jax_compilation_cache_dir  # conftest's, restored below
     try:
         assert compilation.configure(_parse(["--compile-cache", str(tmp_path / "flag")])) == str(tmp_path / "flag")
         assert jax.config.jax_compilation_cache_dir == str(tmp_path / "flag")
@@ -47,7 +48,7 @@ def test_flags_choose_the_folder_or_turn_the_cache_off(tmp_path, monkeypatch):
         assert compilation.configure(_parse(["--no-compile-cache"])) is None
         assert jax.config.jax_compilation_cache_dir is None
     finally:
-        compilation.enable_cache(None)
+        compilation.enable_cache(suite_cache)
     with pytest.raises(SystemExit):
         _parse(["--compile-cache", "x", "--no-compile-cache"])
 
