@@ -44,7 +44,7 @@ from jaxpose.errors import JaxposeInputError
 from jaxpose.io import atomic_write_json, atomic_write_text, read_json
 from jaxpose.landmarks import read_landmarks
 from jaxpose.metrics import pose_report, rotation_error_deg, translation_error
-from jaxpose.pose import ransac_pnp, salmpe
+from jaxpose.pose import Correspondences, ransac_pnp, salmpe
 from jaxpose.pose.sensitivity import landmark_influence
 from jaxpose.pose.tuning import schedule_of, tune_schedule
 from jaxpose.report import figures
@@ -146,8 +146,7 @@ def evaluate(run: Run, uv, conf, valid, pose_cfg=None, schedule=None) -> dict:
     """Landmark error, RANSAC and SA-LMPE scores of held-out landmarks."""
     pose_cfg = pose_cfg or run.cfg.pose
     init = ransac_pnp(uv, run.points, run.ds.camera.K, run.ds.camera.dist, conf, pose_cfg)
-    res = salmpe(jnp.asarray(uv), jnp.asarray(run.points), run.ds.camera, jnp.asarray(init.q), jnp.asarray(init.t),
-                 jnp.asarray(conf), schedule, config=pose_cfg)
+    res = salmpe(Correspondences.create(uv, run.points, run.ds.camera, init.q, init.t, conf), schedule, config=pose_cfg)
     err = landmark_errors(run.truth, run.held, uv, valid)
     return {
         "landmark_px_mean": err["mean_px"],
@@ -194,7 +193,7 @@ def _tuning_images(run: Run, settings: AblationConfig) -> dict:
     if len(idx) < 1:
         raise JaxposeInputError(f"{run.dir}: none of the {len(keep)} tuning images could be read")
     init = ransac_pnp(uv, run.points, run.ds.camera.K, run.ds.camera.dist, conf, cfg.pose)
-    return {"idx": idx, "uv": uv, "conf": conf, "q0": init.q, "t0": init.t}
+    return {"idx": idx, "corr": Correspondences.create(uv, run.points, run.ds.camera, init.q, init.t, conf)}
 
 
 def part_refinement(run: Run, settings: AblationConfig, progress: bool) -> dict:
@@ -211,11 +210,10 @@ def part_refinement(run: Run, settings: AblationConfig, progress: bool) -> dict:
         "SA-LMPE + confidence weights": dataclasses.replace(base, confidence_gate=False, confidence_weighting=True),
         "SA-LMPE + gate + weights": dataclasses.replace(base, confidence_gate=True, confidence_weighting=True),
     }
-    args = (jnp.asarray(uv), jnp.asarray(run.points), run.ds.camera, jnp.asarray(init["q"]), jnp.asarray(init["t"]),
-            jnp.asarray(conf))
+    corr = Correspondences.create(uv, run.points, run.ds.camera, init["q"], init["t"], conf)
 
     def refined(cfg, schedule=None) -> dict:
-        res = salmpe(*args, schedule, config=cfg)
+        res = salmpe(corr, schedule, config=cfg)
         return {**score_poses(run, np.asarray(res.q), np.asarray(res.t), valid),
                 "outliers_per_image": cv_fold.outliers_per_image(uv, res.inliers, valid)}
 
@@ -223,9 +221,8 @@ def part_refinement(run: Run, settings: AblationConfig, progress: bool) -> dict:
     out.update({name: refined(cfg) for name, cfg in variants.items()})
     tune = _tuning_images(run, settings)
     ds = run.ds
-    tuned = tune_schedule(tune["uv"], run.points, ds.camera, tune["q0"], tune["t0"], tune["conf"], ds.q[tune["idx"]],
-                          ds.t[tune["idx"]], config=base, steps=settings.tune_steps, lr=settings.tune_lr,
-                          softness_px=settings.mask_softness_px, progress=progress)
+    tuned = tune_schedule(tune["corr"], ds.q[tune["idx"]], ds.t[tune["idx"]], config=base, steps=settings.tune_steps,
+                          lr=settings.tune_lr, softness_px=settings.mask_softness_px, progress=progress)
     paper = {k: float(getattr(base, k)) for k in tuned.schedule}
     out["SA-LMPE, run's schedule"] = {**refined(base), "schedule": paper}
     out["SA-LMPE, tuned schedule"] = {**refined(base, schedule_of(tuned.schedule, base)), "schedule": tuned.schedule}
@@ -288,8 +285,9 @@ def calibration(predicted: np.ndarray, actual: np.ndarray) -> dict:
 def part_sensitivity(run: Run, settings: AblationConfig, progress: bool) -> dict:
     lmp, init, ref = _npz(run, "landmarks_pred.npz"), _npz(run, "init.npz"), _npz(run, "refined.npz")
     valid = lmp["valid"]
-    inf = landmark_influence(lmp["uv"][valid], run.points, run.ds.camera, init["q"][valid], init["t"][valid],
-                             lmp["confidence"][valid], config=run.cfg.pose, chunk=settings.batch_size)
+    corr = Correspondences.create(lmp["uv"][valid], run.points, run.ds.camera, init["q"][valid], init["t"][valid],
+                                  lmp["confidence"][valid])
+    inf = landmark_influence(corr, config=run.cfg.pose, chunk=settings.batch_size)
     # A derivative needs a usable pose whose final round converged (the implicit adjoint's premise).
     used = inf["valid"] & inf["lm_converged"]
     if not used.any():

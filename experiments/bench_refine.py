@@ -255,12 +255,11 @@ def run(args) -> dict:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
 
-    from jaxpose.geometry import Camera
     from jaxpose.metrics import kpec_score
     from jaxpose.pose.ransac import ransac_pnp
-    from jaxpose.pose.salmpe import salmpe_args, salmpe_jit
+    from jaxpose.pose.correspondences import Correspondences
+    from jaxpose.pose.salmpe import Schedule, salmpe_jit
     from jaxpose.pose.sharded import pad_batch, place, refine_mesh, sharded_salmpe_jit
 
     config = RefineConfig(max_lm_steps=args.max_lm_steps)
@@ -292,11 +291,10 @@ def run(args) -> dict:
 
     camera = Camera.speed()
 
+    corr = Correspondences.create(z, X, camera, init.q, init.t, conf)
+
     def jax_salmpe(cfg: RefineConfig, n: int):
-        a = salmpe_args(
-            jnp.asarray(z[:n]), jnp.asarray(X), camera, jnp.asarray(init.q[:n]), jnp.asarray(init.t[:n]),
-            jnp.asarray(conf[:n]), config=cfg,
-        )
+        a = (corr.take(np.arange(n)), Schedule.from_config(cfg))
         t0 = time.perf_counter()
         compiled = salmpe_jit.lower(*a, config=cfg).compile()
         compile_s = time.perf_counter() - t0
@@ -311,12 +309,7 @@ def run(args) -> dict:
     )
     if args.devices > 1:
         mesh = refine_mesh(args.devices)
-        a, _ = pad_batch(
-            salmpe_args(jnp.asarray(z), jnp.asarray(X), camera, jnp.asarray(init.q), jnp.asarray(init.t),
-                        jnp.asarray(conf), config=config),
-            mesh.size,
-        )
-        a = place(a, mesh)
+        a = place(pad_batch(corr, mesh.size), Schedule.from_config(config), mesh)
         t0 = time.perf_counter()
         compiled = sharded_salmpe_jit(config, mesh).lower(*a).compile()
         c_s = time.perf_counter() - t0

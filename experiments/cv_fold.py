@@ -51,7 +51,7 @@ from jaxpose.geometry import project
 from jaxpose.io import atomic_write, atomic_write_json, atomic_write_text
 from jaxpose.landmarks import landmark_boxes, read_annotations, read_landmarks
 from jaxpose.metrics import iou_report, pose_report
-from jaxpose.pose import ransac_pnp, salmpe
+from jaxpose.pose import Correspondences, ransac_pnp, salmpe
 from jaxpose.pose.depth_prior import box_depth_range
 from jaxpose.report import figures, tables
 from jaxpose.stages import StageRunner
@@ -195,9 +195,9 @@ def stage_refine(cfg, ds, points, run_dir: Path) -> dict:
     # The landmarks RANSAC chose (one candidate each), from their initial pose.
     with np.load(run_dir / "init.npz") as f:
         q0, t0, uv, conf = f["q"], f["t"], f["points2d"], f["confidence"]
-    args = (jnp.asarray(uv), jnp.asarray(points), ds.camera, jnp.asarray(q0), jnp.asarray(t0), jnp.asarray(conf))
+    corr = Correspondences.create(uv, points, ds.camera, q0, t0, conf)
     t_start = time.perf_counter()
-    res = jax.block_until_ready(salmpe(*args, config=cfg.pose))
+    res = jax.block_until_ready(salmpe(corr, config=cfg.pose))
     seconds = time.perf_counter() - t_start
     out = {k: np.asarray(v) for k, v in res._asdict().items()}
     atomic_write(run_dir / "refined.npz", lambda p: np.savez(p, **out))

@@ -19,7 +19,6 @@ import sys
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from experiments import cv_fold
@@ -31,7 +30,7 @@ from jaxpose.errors import JaxposeInputError
 from jaxpose.io import atomic_write_json
 from jaxpose.landmarks import read_landmarks
 from jaxpose.metrics import write_submission
-from jaxpose.pose import salmpe
+from jaxpose.pose import Correspondences, salmpe
 from jaxpose.train.ensemble import stack_variables
 from jaxpose.train.loop import train
 from jaxpose.train.tasks import Truth, detector_task, landmark_task, predict_all, predict_landmarks
@@ -87,8 +86,7 @@ def predict_split(cfg: Config, ds, points, det_vars, lm_vars) -> dict:
     # As in the cv_fold run: RANSAC on the candidates within the boxes' depth range, then
     # SA-LMPE on the points RANSAC chose.
     init, chosen_conf, _ = cv_fold.initial_poses(cfg, ds.camera, points, uv, conf, boxes)
-    res = salmpe(jnp.asarray(init.points2d), jnp.asarray(points), ds.camera, jnp.asarray(init.q), jnp.asarray(init.t),
-                 jnp.asarray(chosen_conf), config=cfg.pose)
+    res = salmpe(Correspondences.create(init.points2d, points, ds.camera, init.q, init.t, chosen_conf), config=cfg.pose)
     return {"q": np.asarray(res.q), "t": np.asarray(res.t), "readable": ok & box_ok, "valid": np.asarray(res.valid)}
 
 

@@ -22,7 +22,6 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from experiments.cli import parse_args, run_and_report
@@ -32,7 +31,8 @@ from jaxpose.geometry import Camera
 from jaxpose.io import atomic_write
 from jaxpose.pose.config import RefineConfig
 from jaxpose.pose.ransac import ransac_pnp
-from jaxpose.pose.salmpe import salmpe_args, salmpe_jit
+from jaxpose.pose.correspondences import Correspondences
+from jaxpose.pose.salmpe import Schedule, salmpe_jit
 from jaxpose.pose.sharded import host_device_flag, pad_batch, place, refine_mesh, sharded_salmpe_jit
 
 REQUIRED = ("points2d", "points3d", "K")
@@ -96,38 +96,31 @@ def load_correspondences(path: str | Path) -> dict:
 def refine_file(input_path: str, output_path: str, config: RefineConfig, devices: int = 1) -> dict:
     jax.config.update("jax_enable_x64", True)  # before any array; float32 stays available as pose.dtype
     mesh = refine_mesh(devices) if devices > 1 else None
-    corr = load_correspondences(input_path)
+    arrays = load_correspondences(input_path)
     # The image size plays no part in the refinement; the principal point's double stands in.
-    size = (max(1, round(2 * corr["K"][0, 2])), max(1, round(2 * corr["K"][1, 2])))
-    camera = Camera(K=corr["K"], dist=np.zeros(5), width=size[0], height=size[1])
+    size = (max(1, round(2 * arrays["K"][0, 2])), max(1, round(2 * arrays["K"][1, 2])))
+    camera = Camera(K=arrays["K"], dist=np.zeros(5), width=size[0], height=size[1])
     camera.validate(f"{input_path}: 'K'")
-    if config.confidence_gate and "confidence" not in corr:
+    if config.confidence_gate and "confidence" not in arrays:
         raise JaxposeInputError(f"{input_path}: pose.confidence_gate needs the 'confidence' array")
 
     t0 = time.perf_counter()
-    if "q_init" in corr:
-        q_init, t_init = corr["q_init"], corr["t_init"]
+    if "q_init" in arrays:
+        q_init, t_init = arrays["q_init"], arrays["t_init"]
     else:
-        init = ransac_pnp(corr["points2d"], corr["points3d"], corr["K"], None, corr.get("confidence"), config)
+        init = ransac_pnp(arrays["points2d"], arrays["points3d"], arrays["K"], None, arrays.get("confidence"), config)
         q_init, t_init = init.q, init.t
     init_s = time.perf_counter() - t0
 
-    args = salmpe_args(
-        jnp.asarray(corr["points2d"]),
-        jnp.asarray(corr["points3d"]),
-        camera,
-        jnp.asarray(q_init),
-        jnp.asarray(t_init),
-        None if "confidence" not in corr else jnp.asarray(corr["confidence"]),
-        config=config,
-    )
+    corr = Correspondences.create(arrays["points2d"], arrays["points3d"], camera, q_init, t_init, arrays.get("confidence"))
+    args = (corr, Schedule.from_config(config))
     if mesh is None:
-        fn = jax.jit(functools.partial(salmpe_jit, config=config))
+        fn = functools.partial(salmpe_jit.lower, config=config)
     else:
-        fn = sharded_salmpe_jit(config, mesh)
-        args = place(pad_batch(args, mesh.size)[0], mesh)
+        args = place(pad_batch(corr, mesh.size), args[1], mesh)
+        fn = sharded_salmpe_jit(config, mesh).lower
     t0 = time.perf_counter()
-    compiled = fn.lower(*args).compile()
+    compiled = fn(*args).compile()
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     result = jax.block_until_ready(compiled(*args))

@@ -25,7 +25,7 @@ from jaxpose.data.tango import LANDMARK_NAMES, TANGO_LANDMARKS
 from jaxpose.geometry import Camera
 from jaxpose.heatmaps import decode_to_image, gaussian_heatmaps, make_decoder
 from jaxpose.io import atomic_write_json
-from jaxpose.pose import RefineConfig, ransac_pnp, salmpe
+from jaxpose.pose import Correspondences, RefineConfig, ransac_pnp, salmpe
 from jaxpose.pose.sensitivity import chunks
 from jaxpose.pose.tuning import TUNED_FIELDS, tune_schedule
 from jaxpose.train.config import AugmentConfig
@@ -63,8 +63,8 @@ def fold():
 
 
 def loss_and_grad(fold, z):
-    return pose_loss_and_grad(z, np.ones((B, 11)), fold["q0"], fold["t0"], fold["q_gt"], fold["t_gt"], np.ones(B),
-                              TANGO_LANDMARKS, Camera.speed(), POSE)
+    corr = Correspondences.create(z, TANGO_LANDMARKS, Camera.speed(), fold["q0"], fold["t0"])
+    return pose_loss_and_grad(corr, fold["q_gt"], fold["t_gt"], np.ones(B), POSE)
 
 
 def test_pose_loss_gradient_matches_finite_differences(fold):
@@ -107,8 +107,8 @@ def test_tuned_schedule_gradient_is_finite_and_nonzero(fold):
     """Through the unrolled refinement with the smooth mask, every schedule parameter moves S."""
     f = make_fold(B, seed=5, outlier_rate=0.25, noise_px=1.0, range_m=(4.0, 8.0))
     q0, t0 = perturbed(f["q_gt"], f["t_gt"], seed=2)
-    result = tune_schedule(f["points2d"], TANGO_LANDMARKS, Camera.speed(), q0, t0, f["confidence"], f["q_gt"],
-                           f["t_gt"], config=dataclasses.replace(POSE, polish_steps=0), steps=1, lr=0.05,
+    corr = Correspondences.create(f["points2d"], TANGO_LANDMARKS, Camera.speed(), q0, t0, f["confidence"])
+    result = tune_schedule(corr, f["q_gt"], f["t_gt"], config=dataclasses.replace(POSE, polish_steps=0), steps=1, lr=0.05,
                            softness_px=8.0, progress=False)  # the unrolled adjoint needs no polish: half the compile
     grad = np.asarray(result.history[0]["grad"])
     assert grad.shape == (len(TUNED_FIELDS),) and np.all(np.isfinite(grad))
@@ -147,9 +147,9 @@ def small_run(tmp_path_factory):
     conf = np.where(np.arange(11) == 3, 0.3, 0.9) * np.ones((len(held), 1))
     init = ransac_pnp(uv, TANGO_LANDMARKS, ds.camera.K, ds.camera.dist, conf, POSE)
     refined = []
+    corr = Correspondences.create(uv, TANGO_LANDMARKS, ds.camera, init.q, init.t, conf)
     for idx, real in chunks(len(held), B):  # B rows at a time: the shapes the tests compile for
-        res = salmpe(jnp.asarray(uv[idx]), jnp.asarray(TANGO_LANDMARKS), ds.camera, jnp.asarray(init.q[idx]),
-                     jnp.asarray(init.t[idx]), jnp.asarray(conf[idx]), config=POSE)
+        res = salmpe(corr.take(idx), config=POSE)
         refined.append({k: np.asarray(v)[:real] for k, v in res._asdict().items()})
     refined = {k: np.concatenate([r[k] for r in refined]) for k in refined[0]}
     atomic_write_json(run / "config.json", config_to_dict(cfg))
@@ -188,8 +188,8 @@ def test_one_finetune_step_lowers_the_pose_loss(small_run, small_task):
 
     def pose_loss(state):
         uv, conf, _ = fns.forward(state, batch, key)
-        return pose_loss_and_grad(np.asarray(uv), np.asarray(conf), q0, t0, batch["q"], batch["t"], batch["valid"],
-                                  TANGO_LANDMARKS, ds.camera, cfg.pose)
+        corr = Correspondences.create(np.asarray(uv), TANGO_LANDMARKS, ds.camera, q0, t0, np.asarray(conf))
+        return pose_loss_and_grad(corr, batch["q"], batch["t"], batch["valid"], cfg.pose)
 
     before, grad = pose_loss(state)
     assert np.all(np.isfinite(grad)) and np.any(grad != 0)
@@ -215,8 +215,7 @@ def test_pose_loss_finetuning_is_a_function_of_its_inputs_and_seed(small_run, sm
         batch, _ = stack_samples([sample(int(i), None) for i in train_idx[:B]], "test")
         uv, conf, _ = (np.asarray(a) for a in fns.forward(state, batch, jax.random.key(0)))
         init = ransac_pnp(uv, TANGO_LANDMARKS, ds.camera.K, ds.camera.dist, conf, cfg.pose)
-        res = salmpe(jnp.asarray(uv), jnp.asarray(TANGO_LANDMARKS), ds.camera, jnp.asarray(init.q),
-                     jnp.asarray(init.t), jnp.asarray(conf), config=cfg.pose)
+        res = salmpe(Correspondences.create(uv, TANGO_LANDMARKS, ds.camera, init.q, init.t, conf), config=cfg.pose)
         return result, np.asarray(res.q), np.asarray(res.t)
 
     (first, q1, t1), (second, q2, t2) = once(), once()

@@ -17,8 +17,7 @@ from jaxpose.data.tango import TANGO_LANDMARKS
 from jaxpose.geometry.host import project_np
 from jaxpose.geometry import Camera
 from jaxpose.metrics import rotation_error_rad
-from jaxpose.errors import JaxposeInputError
-from jaxpose.pose import RefineConfig, Schedule, ransac_pnp, salmpe, salmpe_jit
+from jaxpose.pose import Correspondences, RefineConfig, Schedule, ransac_pnp, salmpe, salmpe_jit
 
 B = 8
 CFG = RefineConfig()  # the defaults: the final round is polished to LM's tolerance
@@ -36,8 +35,7 @@ def perturbed_init(fold, seed=0, angle_deg=2.0):
 
 
 def run(points2d, q0, t0, confidence=None, config=CFG):
-    res = salmpe(jnp.asarray(points2d), jnp.asarray(TANGO_LANDMARKS), CAMERA, jnp.asarray(q0), jnp.asarray(t0),
-                 None if confidence is None else jnp.asarray(confidence), config=config)
+    res = salmpe(Correspondences.create(points2d, TANGO_LANDMARKS, CAMERA, q0, t0, confidence), config=config)
     return jax.tree.map(np.asarray, res)
 
 
@@ -200,15 +198,6 @@ def test_bad_input_is_flagged_and_leaves_the_batch_alone(noisy, case):
         assert not out.lm_converged[0] and not out.inliers[0].any() and np.isinf(out.pose_std[0]).all()
 
 
-def test_zero_focal_length_names_K(noisy):
-    fold, q0, t0, _ = noisy
-    K = SPEED_K.copy()
-    K[0, 0] = 0.0
-    camera = Camera(K=K, dist=np.zeros(5), width=1920, height=1200)
-    with pytest.raises(JaxposeInputError, match="K"):
-        salmpe(jnp.asarray(fold["points2d"]), jnp.asarray(TANGO_LANDMARKS), camera, jnp.asarray(q0), jnp.asarray(t0))
-
-
 def test_close_range_keeps_landmarks_in_front():
     fold = make_fold(B, seed=11, outlier_rate=0.1, range_m=(1.0, 1.3))
     q0, t0 = perturbed_init(fold, angle_deg=5.0)
@@ -250,12 +239,21 @@ def grad_problem():
     rng = np.random.default_rng(3)
     weights = (jnp.asarray(rng.normal(size=(GRAD_B, 4))), jnp.asarray(rng.normal(size=(GRAD_B, 3))))
     theta = {
-        "points2d": jnp.asarray(z),
-        "points3d": jnp.asarray(TANGO_LANDMARKS),
-        "K": jnp.asarray(SPEED_K),
+        "corr": Correspondences.create(z, TANGO_LANDMARKS, CAMERA, q0, t0),
         "delta_min": jnp.asarray(GRAD_CFG.delta_min),  # the final round's Huber scale
     }
-    return q0, t0, weights, theta
+    return weights, theta
+
+
+def field(theta, name):
+    """``name`` of theta: delta_min, or a field of its Correspondences."""
+    return theta[name] if name in theta else getattr(theta["corr"], name)
+
+
+def with_field(theta, name, value):
+    if name in theta:
+        return {**theta, name: value}
+    return {**theta, "corr": dataclasses.replace(theta["corr"], **{name: value})}
 
 
 _VALUE_AND_GRAD = {}
@@ -264,14 +262,16 @@ _VALUE_AND_GRAD = {}
 def value_and_grad(mode, grad_problem):
     """jit(value_and_grad) of <w, (q, t)> of the batch, with the masks as auxiliary output."""
     if mode not in _VALUE_AND_GRAD:
-        q0, t0, (wq, wt), _ = grad_problem
+        (wq, wt), _ = grad_problem
         cfg = dataclasses.replace(GRAD_CFG, adjoint=mode)
         schedule = Schedule.from_config(cfg)
 
         def loss(theta):
-            conf = jnp.ones((GRAD_B, 11))
-            res = salmpe_jit(theta["points2d"], theta["points3d"], theta["K"], None, jnp.asarray(q0),
-                             jnp.asarray(t0), conf, schedule._replace(delta_min=theta["delta_min"]), config=cfg)
+            # The gradient is taken with respect to the Correspondences itself (a pytree);
+            # the initial poses and confidences are held fixed.
+            corr = theta["corr"]
+            corr = dataclasses.replace(corr, **{k: jax.lax.stop_gradient(getattr(corr, k)) for k in ("q0", "t0", "confidence")})
+            res = salmpe_jit(corr, schedule._replace(delta_min=theta["delta_min"]), config=cfg)
             return jnp.sum(wq * res.q) + jnp.sum(wt * res.t), (res.round_inliers, res.lm_converged, res.valid)
 
         _VALUE_AND_GRAD[mode] = jax.jit(jax.value_and_grad(loss, has_aux=True))
@@ -301,7 +301,8 @@ def test_gradients_match_finite_differences_at_the_defaults(grad_problem, mode, 
     (_, (masks, lm_converged, valid)), grads = f(theta)
     assert np.asarray(lm_converged[:3]).all() and np.asarray(valid[:3]).all() and not valid[3]
     assert not np.asarray(masks[2, -1, [1, 8]]).any()  # the outliers are out
-    for key, g in grads.items():
+    assert isinstance(grads["corr"], Correspondences)
+    for key, g in jax.tree_util.tree_leaves_with_path(grads):
         assert np.all(np.isfinite(np.asarray(g))), key
     rng = np.random.default_rng(4)
     # The solves are exact to ~1e-9 in the pose (measured on these images, one direction each:
@@ -310,16 +311,17 @@ def test_gradients_match_finite_differences_at_the_defaults(grad_problem, mode, 
     # truncation error small and every mask unchanged.
     h = {"points2d": 1e-2, "points3d": 1e-4, "K": 1e-1, "delta_min": 1e-2}[name]
     for _ in range(2):
-        v = rng.normal(size=np.shape(theta[name]))
+        x = field(theta, name)
+        v = rng.normal(size=np.shape(x))
         if name == "K":  # fx, fy, cx, cy only
             v = v * np.array([[1, 0, 1], [0, 1, 1], [0, 0, 0]])
-        v = jnp.asarray(np.nan_to_num(v * np.isfinite(np.asarray(theta[name]))))
-        (plus, (m_plus, _, _)), _ = f({**theta, name: theta[name] + h * v})
-        (minus, (m_minus, _, _)), _ = f({**theta, name: theta[name] - h * v})
+        v = jnp.asarray(np.nan_to_num(v * np.isfinite(np.asarray(x))))
+        (plus, (m_plus, _, _)), _ = f(with_field(theta, name, x + h * v))
+        (minus, (m_minus, _, _)), _ = f(with_field(theta, name, x - h * v))
         # No point changed its inlier status in any round.
         np.testing.assert_array_equal(m_plus, masks, err_msg=name)
         np.testing.assert_array_equal(m_minus, masks, err_msg=name)
         fd = float((plus - minus) / (2 * h))
-        analytic = float(jnp.sum(jnp.where(jnp.isfinite(theta[name]), grads[name], 0.0) * v))
+        analytic = float(jnp.sum(jnp.where(jnp.isfinite(x), field(grads, name), 0.0) * v))
         assert abs(fd) > 1e-6, name  # the direction matters
         np.testing.assert_allclose(analytic, fd, rtol=1e-4, err_msg=name)

@@ -1,6 +1,7 @@
 """Pose from 2D-3D landmark correspondences: RANSAC PnP initialisation, LMPE and SA-LMPE."""
 
 from jaxpose.pose.config import RefineConfig
+from jaxpose.pose.correspondences import Correspondences
 from jaxpose.pose.lmpe import (
     LMPEResult,
     huber_rescale,
@@ -10,9 +11,10 @@ from jaxpose.pose.lmpe import (
     robust_residuals,
 )
 from jaxpose.pose.ransac import PnPInit, ransac_pnp
-from jaxpose.pose.salmpe import SALMPEResult, Schedule, salmpe, salmpe_args, salmpe_jit
+from jaxpose.pose.salmpe import SALMPEResult, Schedule, salmpe, salmpe_jit
 
 __all__ = [
+    "Correspondences",
     "LMPEResult",
     "PnPInit",
     "RefineConfig",
@@ -25,6 +27,5 @@ __all__ = [
     "reprojection",
     "robust_residuals",
     "salmpe",
-    "salmpe_args",
     "salmpe_jit",
 ]

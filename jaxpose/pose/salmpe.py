@@ -28,12 +28,10 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry import (
-    Camera,
     camera_to_pixels,
     quat_normalize,
     quat_to_rotmat,
@@ -41,6 +39,7 @@ from jaxpose.geometry import (
     transform,
 )
 from jaxpose.pose.config import RefineConfig
+from jaxpose.pose.correspondences import Correspondences
 from jaxpose.pose.validity import image_spread_px, is_valid
 from jaxpose.pose.lmpe import (
     MIN_DEPTH,
@@ -115,7 +114,10 @@ def _keep_weights(keep, r, eps, droppable, softness: float):
     return jnp.where(jnp.sum(new > 0) >= MIN_POINTS, new, keep)
 
 
-def _salmpe_one(points2d, confidence, q0, t0, points3d, K, dist, schedule: Schedule, config: RefineConfig):
+def _salmpe_one(corr: Correspondences, schedule: Schedule, config: RefineConfig):
+    """One image's refinement: ``corr``'s per-image fields are that image's rows."""
+    points2d, points3d, K, dist = corr.points2d, corr.points3d, corr.K, corr.dist
+    q0, t0, confidence = corr.q0, corr.t0, corr.confidence
     ok2d, ok3d = _all_finite(points2d), _all_finite(points3d)
     z = jnp.where(ok2d[:, None], points2d, 0.0)
     X = jnp.where(ok3d[:, None], points3d, 0.0)
@@ -183,59 +185,17 @@ def _salmpe_one(points2d, confidence, q0, t0, points3d, K, dist, schedule: Sched
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
-def salmpe_jit(points2d, points3d, K, dist, q0, t0, confidence, schedule, *, config: RefineConfig) -> SALMPEResult:
-    """`salmpe` on the arguments from `salmpe_args`; for ahead-of-time compilation."""
-    cast = functools.partial(jnp.asarray, dtype=_dtype(config))
-    dist = None if dist is None else cast(dist)
-    one = functools.partial(_salmpe_one, schedule=jax.tree.map(cast, schedule), config=config)
-    return jax.vmap(one, in_axes=(0, 0, 0, 0, None, None, None))(
-        cast(points2d), cast(confidence), cast(q0), cast(t0), cast(points3d), cast(K), dist
-    )
+def salmpe_jit(corr: Correspondences, schedule: Schedule, *, config: RefineConfig) -> SALMPEResult:
+    """`salmpe` with the schedule given; for ahead-of-time compilation (``salmpe_jit.lower``)."""
+    dtype = _dtype(config)
+    one = functools.partial(_salmpe_one, schedule=jax.tree.map(lambda a: jnp.asarray(a, dtype), schedule), config=config)
+    return jax.vmap(one, in_axes=(corr.map(lambda _: 0, lambda _: None),))(corr.astype(dtype))
 
 
-def salmpe_args(
-    points2d: Float[Array, "batch n 2"],
-    points3d: Float[Array, "n 3"],
-    camera: Camera,
-    q0: Float[Array, "batch 4"],
-    t0: Float[Array, "batch 3"],
-    confidence: Float[Array, "batch n"] | None = None,
-    schedule: Schedule | None = None,
-    *,
-    config: RefineConfig = RefineConfig(),
-) -> tuple:
-    """The positional arguments of `salmpe_jit`. A camera whose distortion is concretely
-    zero takes the distortion-free path (the polynomial and its Jacobian are a large part
-    of an LM step); a traced one (e.g. differentiated) keeps it."""
-    if not any(isinstance(a, jax.core.Tracer) for a in (camera.K, camera.dist)):
-        camera.validate("salmpe: camera")  # e.g. a zero focal length, named as K
-    dist = camera.dist
-    if not isinstance(dist, jax.core.Tracer) and not np.any(np.asarray(dist) != 0):
-        dist = None
-    if confidence is None:
-        confidence = jnp.ones(jnp.shape(points2d)[:2], _dtype(config))
-    if schedule is None:
-        schedule = Schedule.from_config(config)
-    return points2d, points3d, camera.K, dist, q0, t0, confidence, schedule
-
-
-def salmpe(
-    points2d: Float[Array, "batch n 2"],
-    points3d: Float[Array, "n 3"],
-    camera: Camera,
-    q0: Float[Array, "batch 4"],
-    t0: Float[Array, "batch 3"],
-    confidence: Float[Array, "batch n"] | None = None,
-    schedule: Schedule | None = None,
-    *,
-    config: RefineConfig = RefineConfig(),
-) -> SALMPEResult:
-    """SA-LMPE of a batch of images sharing the landmarks ``points3d`` and the camera.
-
-    ``points2d`` in 0-based pixels; (q0, t0) the initial SPEED poses; ``confidence`` the
-    heatmap confidences (all 1 if None); ``schedule`` defaults to the config's. Computes in
-    ``config.dtype``, in one jit-compiled call. Differentiable with respect to every float
-    input (``config.adjoint``).
+def salmpe(corr: Correspondences, schedule: Schedule | None = None, *, config: RefineConfig = RefineConfig()) -> SALMPEResult:
+    """SA-LMPE of a batch of images sharing the landmarks and the camera (``corr``, from
+    `Correspondences.create`), from their initial poses. ``schedule`` defaults to the
+    config's. Computes in ``config.dtype``, in one jit-compiled call. Differentiable with
+    respect to every float field of ``corr`` and the schedule (``config.adjoint``).
     """
-    args = salmpe_args(points2d, points3d, camera, q0, t0, confidence, schedule, config=config)
-    return salmpe_jit(*args, config=config)
+    return salmpe_jit(corr, Schedule.from_config(config) if schedule is None else schedule, config=config)

@@ -9,6 +9,7 @@ one compilation.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Iterator
 
@@ -17,25 +18,26 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from jaxpose.geometry import Camera
 from jaxpose.pose.config import RefineConfig
-from jaxpose.pose.salmpe import salmpe_args, salmpe_jit
+from jaxpose.pose.correspondences import Correspondences
+from jaxpose.pose.salmpe import Schedule, salmpe_jit
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
 def salmpe_vjp(
-    points2d, points3d, K, dist, q0, t0, confidence, schedule, ct_q, ct_t, *, config: RefineConfig
+    corr: Correspondences, schedule: Schedule, ct_q: Float[Array, "batch 4"], ct_t: Float[Array, "batch 3"], *,
+    config: RefineConfig,
 ) -> Float[Array, "batch n 2"]:
-    """sum_b <ct_q_b, dq_b/dz> + <ct_t_b, dt_b/dz> with respect to ``points2d`` (the arguments
-    of `salmpe_jit`, then the cotangents (B, 4) and (B, 3)). Each image's pose depends only
-    on its own landmarks, so row b is image b's own pull-back."""
+    """sum_b <ct_q_b, dq_b/dz> + <ct_t_b, dt_b/dz> with respect to ``corr.points2d``. Each
+    image's pose depends only on its own landmarks, so row b is image b's own pull-back."""
 
     def pose(z):
-        res = salmpe_jit(z, points3d, K, dist, q0, t0, confidence, schedule, config=config)
+        res = salmpe_jit(dataclasses.replace(corr, points2d=z), schedule, config=config)
         return res.q, res.t
 
-    _, pull = jax.vjp(pose, points2d)
-    return pull((ct_q.astype(q0.dtype), ct_t.astype(t0.dtype)))[0]
+    _, pull = jax.vjp(pose, corr.points2d)
+    dtype = jnp.dtype(config.dtype)  # the refined pose's
+    return pull((ct_q.astype(dtype), ct_t.astype(dtype)))[0]
 
 
 def chunks(n: int, size: int) -> Iterator[tuple[np.ndarray, int]]:
@@ -47,38 +49,26 @@ def chunks(n: int, size: int) -> Iterator[tuple[np.ndarray, int]]:
         yield np.concatenate([idx, np.full(size - len(idx), idx[-1])]), len(idx)
 
 
-def landmark_influence(
-    points2d: Float[np.ndarray, "batch n 2"],
-    points3d: Float[np.ndarray, "n 3"],
-    camera: Camera,
-    q0: Float[np.ndarray, "batch 4"],
-    t0: Float[np.ndarray, "batch 3"],
-    confidence: Float[np.ndarray, "batch n"],
-    *,
-    config: RefineConfig,
-    chunk: int,
-) -> dict[str, np.ndarray]:
-    """Per image and landmark, how far the refined pose moves per pixel of that landmark:
+def landmark_influence(corr: Correspondences, *, config: RefineConfig, chunk: int) -> dict[str, np.ndarray]:
+    """Per image and landmark of ``corr``, how far the refined pose moves per pixel of that landmark:
     ``rotation`` = ||d angle / d z_i|| (rad/px, the Frobenius norm of 2 (I - q q^T) dq/dz_i,
     the rotation angle's rate), ``translation`` = ||dt/dz_i|| / ||t|| (1/px, S_T's rate);
     both in the units of the score. Also the refined ``q``, ``t``, ``inliers``, ``valid``,
     ``lm_converged``: the influences are the implicit adjoint's, exact only where
     lm_converged (average over those). An outlier has influence 0 (it is masked out of the
     final round)."""
-    dtype = jnp.dtype(config.dtype)
-    B, N, _ = np.shape(points2d)
-    arrays = [np.asarray(a, dtype) for a in (points2d, q0, t0, confidence)]
+    corr = corr.astype(config.dtype)
+    schedule = Schedule.from_config(config)
     fields = ("q", "t", "inliers", "valid", "lm_converged")
     out = {k: [] for k in ("rotation", "translation") + fields}
-    for idx, real in chunks(B, chunk):
-        z, q_init, t_init, conf = (a[idx] for a in arrays)
-        args = salmpe_args(z, np.asarray(points3d, dtype), camera, q_init, t_init, conf, config=config)
-        res = jax.tree.map(np.asarray, salmpe_jit(*args, config=config))
+    for idx, real in chunks(corr.batch, chunk):
+        part = corr.take(idx)
+        res = jax.tree.map(np.asarray, salmpe_jit(part, schedule, config=config))
         # Rows of the Jacobians: one pull-back per pose coordinate, batched over the images.
         eye_q, eye_t = np.eye(4), np.eye(3)
         zero_q, zero_t = np.zeros((chunk, 4)), np.zeros((chunk, 3))
-        Jq = np.stack([np.asarray(salmpe_vjp(*args, np.tile(eye_q[k], (chunk, 1)), zero_t, config=config)) for k in range(4)], 1)
-        Jt = np.stack([np.asarray(salmpe_vjp(*args, zero_q, np.tile(eye_t[k], (chunk, 1)), config=config)) for k in range(3)], 1)
+        Jq = np.stack([np.asarray(salmpe_vjp(part, schedule, np.tile(eye_q[k], (chunk, 1)), zero_t, config=config)) for k in range(4)], 1)
+        Jt = np.stack([np.asarray(salmpe_vjp(part, schedule, zero_q, np.tile(eye_t[k], (chunk, 1)), config=config)) for k in range(3)], 1)
         tangent = np.eye(4) - res.q[:, :, None] * res.q[:, None, :]  # d angle = 2 |P dq| for unit q
         d_angle = 2 * np.einsum("bij,bjnc->binc", tangent, Jq)
         norm_t = np.linalg.norm(res.t, axis=1)[:, None]

@@ -18,19 +18,15 @@ import os
 from typing import Sequence
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
-from jaxtyping import Array, Float
 
 from jaxpose.errors import JaxposeInputError
-from jaxpose.geometry import Camera
 from jaxpose.pose.config import RefineConfig
-from jaxpose.pose.salmpe import SALMPEResult, Schedule, salmpe_args, salmpe_jit
+from jaxpose.pose.correspondences import Correspondences
+from jaxpose.pose.salmpe import SALMPEResult, Schedule, salmpe_jit
 
 AXIS = "batch"
-# salmpe_jit's positional arguments: which are per image (split) and which shared.
-_PER_IMAGE = (True, False, False, False, True, True, True, False)
 _HOST_DEVICES = "--xla_force_host_platform_device_count"
 
 
@@ -57,47 +53,30 @@ def refine_mesh(devices: int | Sequence[jax.Device]) -> Mesh:
 
 @functools.lru_cache(maxsize=16)
 def sharded_salmpe_jit(config: RefineConfig, mesh: Mesh):
-    """jit(points2d, points3d, K, dist, q0, t0, confidence, schedule) -> SALMPEResult, like
-    `salmpe_jit`, on a batch that divides by ``mesh.size``; cached per (config, mesh)."""
-    split, shared = _shardings(mesh)
-    return jax.jit(
-        functools.partial(salmpe_jit, config=config),
-        in_shardings=tuple(split if per else shared for per in _PER_IMAGE),
-        out_shardings=split,
-    )
+    """jit(corr, schedule) -> SALMPEResult, like `salmpe_jit`, on arguments that `place` put
+    on ``mesh`` (the input shardings are theirs) with a batch that divides by ``mesh.size``;
+    cached per (config, mesh)."""
+    return jax.jit(functools.partial(salmpe_jit, config=config), out_shardings=_shardings(mesh)[0])
 
 
 def _shardings(mesh: Mesh) -> tuple[NamedSharding, NamedSharding]:
     return NamedSharding(mesh, PartitionSpec(AXIS)), NamedSharding(mesh, PartitionSpec())
 
 
-def pad_batch(args: tuple, devices: int) -> tuple[tuple, int]:
-    """`salmpe_args` with the per-image arrays padded to a multiple of ``devices`` rows (copies
-    of the last image); and the real batch size."""
-    batch = int(np.shape(args[0])[0])
-    pad = -batch % devices
-    if not pad:
-        return args, batch
-
-    def grow(a):
-        return jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])
-
-    return tuple(grow(a) if per else a for a, per in zip(args, _PER_IMAGE)), batch
+def pad_batch(corr: Correspondences, devices: int) -> Correspondences:
+    """``corr`` with its images padded to a multiple of ``devices`` (copies of the last one)."""
+    return corr.take(np.minimum(np.arange(corr.batch + -corr.batch % devices), corr.batch - 1))
 
 
-def place(args: tuple, mesh: Mesh) -> tuple:
-    """The arguments on the mesh: per-image arrays split over it, the rest replicated."""
+def place(corr: Correspondences, schedule: Schedule, mesh: Mesh) -> tuple[Correspondences, Schedule]:
+    """The arguments on the mesh: the per-image arrays split over it, the rest replicated."""
     split, shared = _shardings(mesh)
-    return tuple(jax.device_put(a, split if per else shared) for a, per in zip(args, _PER_IMAGE))
+    corr = corr.map(lambda a: jax.device_put(a, split), lambda a: jax.device_put(a, shared))
+    return corr, jax.device_put(schedule, shared)
 
 
 def salmpe_sharded(
-    points2d: Float[Array, "batch n 2"],
-    points3d: Float[Array, "n 3"],
-    camera: Camera,
-    q0: Float[Array, "batch 4"],
-    t0: Float[Array, "batch 3"],
-    confidence: Float[Array, "batch n"] | None = None,
+    corr: Correspondences,
     schedule: Schedule | None = None,
     *,
     config: RefineConfig = RefineConfig(),
@@ -106,6 +85,6 @@ def salmpe_sharded(
     """`salmpe` with the batch split over ``devices`` (a count of local devices, or the
     devices); the same result as on one device. Any batch size."""
     mesh = refine_mesh(devices)
-    args, batch = pad_batch(salmpe_args(points2d, points3d, camera, q0, t0, confidence, schedule, config=config), mesh.size)
-    out = sharded_salmpe_jit(config, mesh)(*place(args, mesh))
-    return jax.tree.map(lambda a: a[:batch], out)
+    schedule = Schedule.from_config(config) if schedule is None else schedule
+    out = sharded_salmpe_jit(config, mesh)(*place(pad_batch(corr, mesh.size), schedule, mesh))
+    return jax.tree.map(lambda a: a[: corr.batch], out)

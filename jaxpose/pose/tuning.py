@@ -23,10 +23,10 @@ import optax
 from jaxtyping import Array, Float
 from tqdm import tqdm
 
-from jaxpose.geometry import Camera
 from jaxpose.metrics.pose import kpec_score
 from jaxpose.pose.config import RefineConfig
-from jaxpose.pose.salmpe import Schedule, salmpe_args, salmpe_jit
+from jaxpose.pose.correspondences import Correspondences
+from jaxpose.pose.salmpe import Schedule, salmpe_jit
 
 TUNED_FIELDS = ("delta0", "eps0", "lambda_delta", "lambda_eps")
 
@@ -56,10 +56,9 @@ def tuning_config(config: RefineConfig, softness_px: float) -> RefineConfig:
     return dataclasses.replace(config, adjoint="unrolled", mask_softness_px=softness_px)
 
 
-def mean_score(p: ScheduleParams, base: Schedule, args: tuple, q_gt, t_gt, *, config: RefineConfig):
-    """Mean S of the poses SA-LMPE refines from ``args`` (`salmpe_args` without the schedule)
-    with the schedule of ``p``."""
-    res = salmpe_jit(*args, to_schedule(p, base), config=config)
+def mean_score(p: ScheduleParams, base: Schedule, corr: Correspondences, q_gt, t_gt, *, config: RefineConfig):
+    """Mean S of the poses SA-LMPE refines from ``corr`` with the schedule of ``p``."""
+    res = salmpe_jit(corr, to_schedule(p, base), config=config)
     return jnp.mean(kpec_score(q_gt, t_gt, res.q, res.t))
 
 
@@ -72,12 +71,7 @@ class TuningResult(NamedTuple):
 
 
 def tune_schedule(
-    points2d: Float[np.ndarray, "batch n 2"],
-    points3d: Float[np.ndarray, "n 3"],
-    camera: Camera,
-    q0: Float[np.ndarray, "batch 4"],
-    t0: Float[np.ndarray, "batch 3"],
-    confidence: Float[np.ndarray, "batch n"],
+    corr: Correspondences,
     q_gt: Float[np.ndarray, "batch 4"],
     t_gt: Float[np.ndarray, "batch 3"],
     *,
@@ -87,21 +81,21 @@ def tune_schedule(
     softness_px: float,
     progress: bool = True,
 ) -> TuningResult:
-    """Adam on the schedule parameters from the config's schedule; returns the schedule of
-    the step with the lowest mean S (the first, untuned, included) and the history. A
-    non-finite score or gradient is an error (naming the step), not a skipped step."""
+    """Adam on the schedule parameters from the config's schedule, on the images of ``corr``
+    against their true poses; returns the schedule of the step with the lowest mean S (the
+    first, untuned, included) and the history. A non-finite score or gradient is an error
+    (naming the step), not a skipped step."""
     cfg = tuning_config(config, softness_px)
     dtype = jnp.dtype(cfg.dtype)
-    args = salmpe_args(*(jnp.asarray(a, dtype) for a in (points2d, points3d)), camera,
-                       *(jnp.asarray(a, dtype) for a in (q0, t0, confidence)), config=cfg)
-    base, args = args[-1], args[:-1]
+    corr = corr.astype(dtype)
+    base = Schedule.from_config(cfg)
     q_gt, t_gt = jnp.asarray(q_gt, dtype), jnp.asarray(t_gt, dtype)
     p = to_params(base)
     opt = optax.adam(lr)
     state = opt.init(p)
     history = []
     for step in tqdm(range(steps + 1), desc="schedule tuning", disable=not progress, unit="step"):
-        value, grad = mean_score_and_grad(p, base, args, q_gt, t_gt, config=cfg)
+        value, grad = mean_score_and_grad(p, base, corr, q_gt, t_gt, config=cfg)
         schedule = {k: float(v) for k, v in zip(TUNED_FIELDS, (getattr(to_schedule(p, base), f) for f in TUNED_FIELDS))}
         g = np.asarray(jnp.stack(list(grad)))
         if not (np.isfinite(float(value)) and np.all(np.isfinite(g))):

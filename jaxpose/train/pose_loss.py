@@ -33,7 +33,7 @@ from jaxpose.data.crops import colour_jitter
 from jaxpose.geometry import Camera
 from jaxpose.heatmaps import decode_to_image, make_decoder, output_maps
 from jaxpose.metrics.pose import kpec_score
-from jaxpose.pose import RefineConfig, ransac_pnp, salmpe_args, salmpe_jit
+from jaxpose.pose import Correspondences, RefineConfig, Schedule, ransac_pnp, salmpe_jit
 from jaxpose.pose.sensitivity import salmpe_vjp
 from jaxpose.train.config import AugmentConfig, HeatmapConfig
 from jaxpose.train.loader import Loader, SampleFn
@@ -58,34 +58,28 @@ _score_and_cotangent = jax.jit(jax.value_and_grad(pose_score, argnums=(0, 1)))
 
 
 def pose_loss_and_grad(
-    points2d: Float[np.ndarray, "batch n 2"],
-    confidence: Float[np.ndarray, "batch n"],
-    q0: Float[np.ndarray, "batch 4"],
-    t0: Float[np.ndarray, "batch 3"],
+    corr: Correspondences,
     q_gt: Float[np.ndarray, "batch 4"],
     t_gt: Float[np.ndarray, "batch 3"],
     weight: Float[np.ndarray, " batch"],
-    points3d: Float[np.ndarray, "n 3"],
-    camera: Camera,
     config: RefineConfig,
 ) -> tuple[float, np.ndarray]:
-    """(mean S of the poses SA-LMPE refines from the fixed (q0, t0), its gradient with respect
-    to ``points2d``). Images whose final round did not converge (``lm_converged`` False: the
-    implicit adjoint's gradient would be wrong) count in the loss, not in the gradient. Computed in
-    ``config.dtype`` (inputs are cast first, so that float32 landmarks from the net reuse the
-    float64 compilation)."""
+    """(mean S of the poses SA-LMPE refines from ``corr`` (its initial poses fixed), its
+    gradient with respect to ``corr.points2d``). Images whose final round did not converge
+    (``lm_converged`` False: the implicit adjoint's gradient would be wrong) count in the loss,
+    not in the gradient. Computed in ``config.dtype`` (inputs are cast first, so that float32
+    landmarks from the net reuse the float64 compilation)."""
     dtype = jnp.dtype(config.dtype)
-    z, conf, q0, t0, q_gt, t_gt, weight, X = (
-        np.asarray(a, dtype) for a in (points2d, confidence, q0, t0, q_gt, t_gt, weight, points3d)
-    )
-    args = salmpe_args(z, X, camera, q0, t0, conf, config=config)
-    res = salmpe_jit(*args, config=config)
+    corr = corr.astype(dtype)
+    q_gt, t_gt, weight = (np.asarray(a, dtype) for a in (q_gt, t_gt, weight))
+    schedule = Schedule.from_config(config)
+    res = salmpe_jit(corr, schedule, config=config)
     loss, (ct_q, ct_t) = _score_and_cotangent(res.q, res.t, q_gt, t_gt, weight)
     # The implicit adjoint is exact only where the final round converged: the other images
     # count in the loss but add nothing to its gradient.
     converged = np.asarray(res.lm_converged)[:, None]
     ct_q, ct_t = np.where(converged, ct_q, 0.0), np.where(converged, ct_t, 0.0)
-    grad = np.asarray(salmpe_vjp(*args, ct_q, ct_t, config=config))
+    grad = np.asarray(salmpe_vjp(corr, schedule, ct_q, ct_t, config=config))
     return float(loss), grad
 
 
@@ -179,8 +173,8 @@ def finetune(
         if pose_weight:
             uv, conf, hm_loss = (np.asarray(a) for a in fns.forward(state, arrays, key))
             init = ransac_pnp(uv, points3d, camera.K, camera.dist, conf, pose_config)
-            pose_loss, cotangent = pose_loss_and_grad(uv, conf, init.q, init.t, arrays["q"], arrays["t"],
-                                                      arrays["valid"], points3d, camera, pose_config)
+            corr = Correspondences.create(uv, points3d, camera, init.q, init.t, conf)
+            pose_loss, cotangent = pose_loss_and_grad(corr, arrays["q"], arrays["t"], arrays["valid"], pose_config)
             if scale is None:
                 scale = (float(hm_loss), pose_loss) if normalise else (1.0, 1.0)
         elif scale is None:
