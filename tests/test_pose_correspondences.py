@@ -74,14 +74,14 @@ def test_defaults_and_the_distortion_free_path():
 
 def test_take_and_map_split_per_image_from_shared():
     corr = Correspondences.create(**arrays())
-    part = corr.take(np.array([2, 0, 0]))
     rows = np.array([2, 0, 0])
+    part = corr.take(rows)
     np.testing.assert_array_equal(part.points2d, np.asarray(corr.points2d)[rows])
     np.testing.assert_array_equal(part.q0, np.asarray(corr.q0)[rows])
     assert part.points3d is corr.points3d and part.K is corr.K
-    axes = corr.map(lambda _: 0, lambda _: None)
-    assert (axes.points2d, axes.confidence, axes.q0, axes.t0, axes.points3d, axes.K, axes.dist) == (0, 0, 0, 0, None,
-                                                                                                     None, None)
+    axes = corr.batch_axes()
+    assert (axes.points2d, axes.confidence, axes.q0, axes.t0) == (0, 0, 0, 0)
+    assert (axes.points3d, axes.K, axes.dist) == (None, None, None)
 
 
 def test_jit_vmap_and_grad_see_the_arrays():
@@ -90,9 +90,9 @@ def test_jit_vmap_and_grad_see_the_arrays():
     def weighted(c):  # one image's confidence-weighted sum of its points, scaled by K's focal length
         return c.K[0, 0] * jnp.sum(c.confidence[:, None] * c.points2d)
 
-    per_image = jax.jit(jax.vmap(weighted, in_axes=(corr.map(lambda _: 0, lambda _: None),)))(corr)
+    per_image = jax.jit(jax.vmap(weighted, in_axes=(corr.batch_axes(),)))(corr)
     np.testing.assert_allclose(per_image, CAMERA.K[0, 0] * np.einsum("bn,bnc->b", corr.confidence, corr.points2d))
-    grad = jax.grad(lambda c: jnp.sum(jax.vmap(weighted, in_axes=(c.map(lambda _: 0, lambda _: None),))(c)))(corr)
+    grad = jax.grad(lambda c: jnp.sum(jax.vmap(weighted, in_axes=(c.batch_axes(),))(c)))(corr)
     assert isinstance(grad, Correspondences) and grad.dist is None
     np.testing.assert_allclose(grad.points2d, CAMERA.K[0, 0] * np.broadcast_to(corr.confidence[..., None], (B, N, 2)))
     np.testing.assert_allclose(grad.confidence, CAMERA.K[0, 0] * corr.points2d.sum(-1))

@@ -83,6 +83,10 @@ class Correspondences:
             out[field.name] = None if a is None else (per_image if field.name in PER_IMAGE else shared)(a)
         return Correspondences(**out)
 
+    def batch_axes(self) -> Correspondences:
+        """vmap's ``in_axes`` for this batch: 0 for the per-image fields, None for the shared."""
+        return self.map(lambda _: 0, lambda _: None)
+
     def take(self, rows) -> Correspondences:
         """The images ``rows`` (indices, which may repeat); the shared fields as they are."""
         return self.map(lambda a: a[rows], lambda a: a)

@@ -189,7 +189,7 @@ def salmpe_jit(corr: Correspondences, schedule: Schedule, *, config: RefineConfi
     """`salmpe` with the schedule given; for ahead-of-time compilation (``salmpe_jit.lower``)."""
     dtype = _dtype(config)
     one = functools.partial(_salmpe_one, schedule=jax.tree.map(lambda a: jnp.asarray(a, dtype), schedule), config=config)
-    return jax.vmap(one, in_axes=(corr.map(lambda _: 0, lambda _: None),))(corr.astype(dtype))
+    return jax.vmap(one, in_axes=(corr.batch_axes(),))(corr.astype(dtype))
 
 
 def salmpe(corr: Correspondences, schedule: Schedule | None = None, *, config: RefineConfig = RefineConfig()) -> SALMPEResult:
