@@ -270,7 +270,8 @@ def value_and_grad(mode, grad_problem):
             # The gradient is taken with respect to the Correspondences itself (a pytree);
             # the initial poses and confidences are held fixed.
             corr = theta["corr"]
-            corr = dataclasses.replace(corr, **{k: jax.lax.stop_gradient(getattr(corr, k)) for k in ("q0", "t0", "confidence")})
+            fixed = {k: jax.lax.stop_gradient(getattr(corr, k)) for k in ("q0", "t0", "confidence")}
+            corr = dataclasses.replace(corr, **fixed)
             res = salmpe_jit(corr, schedule._replace(delta_min=theta["delta_min"]), config=cfg)
             return jnp.sum(wq * res.q) + jnp.sum(wt * res.t), (res.round_inliers, res.lm_converged, res.valid)
 

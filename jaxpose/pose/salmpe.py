@@ -188,11 +188,14 @@ def _salmpe_one(corr: Correspondences, schedule: Schedule, config: RefineConfig)
 def salmpe_jit(corr: Correspondences, schedule: Schedule, *, config: RefineConfig) -> SALMPEResult:
     """`salmpe` with the schedule given; for ahead-of-time compilation (``salmpe_jit.lower``)."""
     dtype = _dtype(config)
-    one = functools.partial(_salmpe_one, schedule=jax.tree.map(lambda a: jnp.asarray(a, dtype), schedule), config=config)
+    schedule = jax.tree.map(lambda a: jnp.asarray(a, dtype), schedule)
+    one = functools.partial(_salmpe_one, schedule=schedule, config=config)
     return jax.vmap(one, in_axes=(corr.batch_axes(),))(corr.astype(dtype))
 
 
-def salmpe(corr: Correspondences, schedule: Schedule | None = None, *, config: RefineConfig = RefineConfig()) -> SALMPEResult:
+def salmpe(
+    corr: Correspondences, schedule: Schedule | None = None, *, config: RefineConfig = RefineConfig()
+) -> SALMPEResult:
     """SA-LMPE of a batch of images sharing the landmarks and the camera (``corr``, from
     `Correspondences.create`), from their initial poses. ``schedule`` defaults to the
     config's. Computes in ``config.dtype``, in one jit-compiled call. Differentiable with
