@@ -51,7 +51,7 @@ from jaxpose.geometry import project
 from jaxpose.io import atomic_write, atomic_write_json, atomic_write_text
 from jaxpose.landmarks import landmark_boxes, read_annotations, read_landmarks
 from jaxpose.metrics import iou_report, pose_report
-from jaxpose.pose import ransac_pnp, salmpe
+from jaxpose.pose import Correspondences, ransac_pnp, salmpe
 from jaxpose.pose.ransac import PnPInit
 from jaxpose.pose.depth_prior import box_depth_range
 from jaxpose.report import figures, tables
@@ -197,10 +197,9 @@ def stage_refine(cfg, ds, points, run_dir: Path) -> dict:
     # set), from their initial pose.
     with np.load(run_dir / "init.npz") as f:
         init, conf = PnPInit(**{k: f[k] for k in PnPInit._fields}), f["confidence"]
-    uv = init.refinement_points(cfg.pose)
-    args = (jnp.asarray(uv), jnp.asarray(points), ds.camera, jnp.asarray(init.q), jnp.asarray(init.t), jnp.asarray(conf))
+    corr = Correspondences.create(init.refinement_points(cfg.pose), points, ds.camera, init.q, init.t, conf)
     t_start = time.perf_counter()
-    res = jax.block_until_ready(salmpe(*args, config=cfg.pose))
+    res = jax.block_until_ready(salmpe(corr, config=cfg.pose))
     seconds = time.perf_counter() - t_start
     out = {k: np.asarray(v) for k, v in res._asdict().items()}
     atomic_write(run_dir / "refined.npz", lambda p: np.savez(p, **out))
