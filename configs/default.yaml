@@ -133,6 +133,7 @@ pose:
   ransac_seed: 0
   ransac_depth_range_m: [0.5, 500.0]
   ransac_depth_slack: 1.5
+  refine_from_inliers: false
   delta0: 5.0
   eps0: 50.0
   delta_min: 1.0
