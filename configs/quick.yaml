@@ -72,7 +72,8 @@ train:
   seed: 0
   fold: 1
   # The net underfits 4000 images: 5 epochs (20,000 samples) gave 5.02 px median on fold 1's
-  # detector boxes, 10 epochs 3.34 px (mean S 0.59 -> 0.44); 7 is what the 20 minutes hold.
+  # detector boxes, 10 epochs 3.34 px (mean S 0.59 -> 0.44). 7 epochs took 1011 s of fold 1's
+  # 32-minute run (over the 20-minute target; the detector took 835 s).
   # (docs/results.md: "2026-12-16 17:50 — more data, longer training, SA-LMPE's start")
   epochs: 7
   batch_size: 8  # twice the updates per epoch
