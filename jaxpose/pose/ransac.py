@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import warnings
 from typing import NamedTuple
 
 import cv2
@@ -164,10 +163,8 @@ def _failure_translation(ranges: np.ndarray, z: np.ndarray, K: np.ndarray, confi
     depth = np.sqrt(lo * np.maximum(hi, lo))
     centre = np.tile(K[:2, 2], (len(z), 1))
     seen = np.all(np.isfinite(z), -1).any(-1)
-    if seen.any():
-        with warnings.catch_warnings():  # all-NaN rows are the unseen ones, replaced below
-            warnings.simplefilter("ignore", RuntimeWarning)
-            centre[seen] = np.nanmedian(np.where(np.isfinite(z[seen]), z[seen], np.nan), axis=1)
+    if seen.any():  # each seen row has a finite point: nanmedian never meets an all-NaN column
+        centre[seen] = np.nanmedian(np.where(np.isfinite(z[seen]), z[seen], np.nan), axis=1)
     # Within an image's width of the frame (the principal point is near its middle): points
     # of 1e30 px give no sane ray.
     centre = np.clip(centre, -K[:2, 2], 3 * K[:2, 2])
