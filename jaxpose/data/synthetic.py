@@ -489,9 +489,8 @@ def _init_worker(seed: int, scale: float, n_train: int) -> None:
     _WORKER_GENERATOR = SyntheticGenerator(seed, scale, n_train)
 
 
-def _render_jpeg(job: tuple[str, int]) -> bytes:
-    split, index = job
-    return _encode_jpeg(_WORKER_GENERATOR.render(_WORKER_GENERATOR.scene(split, index)))
+def _render_jpeg(scene: Scene) -> bytes:
+    return _encode_jpeg(_WORKER_GENERATOR.render(scene))
 
 
 def _write_split(
@@ -505,18 +504,19 @@ def _write_split(
     labels, missing = [], []
     for index in range(count):
         filename = f"img{first_number + index:06d}.jpg"
-        labels.append(_label(filename, gen.scene(split, index)))
+        scene = gen.scene(split, index)
+        labels.append(_label(filename, scene))
         if (folder / filename).exists():
             bar.update()
         else:
-            missing.append(index)
-    jobs = [(split, index) for index in missing]
+            missing.append((filename, scene))
+    scenes = [scene for _, scene in missing]
     if pool is None:
-        jpegs = (_encode_jpeg(gen.render(gen.scene(split, index))) for index in missing)
+        jpegs = (_encode_jpeg(gen.render(scene)) for scene in scenes)
     else:
-        jpegs = pool.imap(_render_jpeg, jobs, chunksize=8)
-    for index, jpg in zip(missing, jpegs):
-        atomic_write(folder / labels[index]["filename"], lambda tmp: tmp.write_bytes(jpg))
+        jpegs = pool.imap(_render_jpeg, scenes, chunksize=8)
+    for (filename, _), jpg in zip(missing, jpegs):
+        atomic_write(folder / filename, lambda tmp: tmp.write_bytes(jpg))
         bar.update()
     return labels, len(missing)
 
