@@ -1,8 +1,8 @@
 """Two CPU processes on JAX's distributed runtime (127.0.0.1, a free port) train like one.
 
 Each process has one CPU device; the global batch of 4 is split 2 + 2 over the processes.
-The same training in one process over two host devices, and on one device, gives the same
-parameters. Killing one of the two processes ends the other with an error, not a hang.
+The same training in one process over two host devices gives the same parameters (and two
+devices train like one: tests/test_train_sharding.py). Killing one of the two processes ends the other with an error, not a hang.
 """
 
 import json
@@ -34,6 +34,9 @@ WORKER = textwrap.dedent(
         num_processes=n if n > 1 else None, process_id=rank if n > 1 else None,
         init_timeout=60, heartbeat_timeout=5, barrier_timeout=60))
     import jax
+    from jaxpose import compilation
+    # The suite's shared cache: the kill test's processes reuse the first test's compilation.
+    compilation.enable_cache(compilation.default_cache_dir())
     from jaxpose.config import Config
     from jaxpose.data import open_split
     from jaxpose.data.tango import TANGO_LANDMARKS
@@ -97,8 +100,8 @@ def data(tmp_path_factory):
 def test_two_processes_train_like_one(data, tmp_path):
     port = _free_port()
     procs = [_start(r, 2, port, data, tmp_path / "two", epochs=2) for r in range(2)]
-    # References: one process over two host devices (the same split), and one device.
-    refs = {d: _start(0, 1, 0, data, tmp_path / f"one{d}", epochs=2, devices=d) for d in (2, 1)}
+    # Reference: one process over two host devices (the same split).
+    ref = _start(0, 1, 0, data, tmp_path / "one", epochs=2, devices=2)
     results = [_finish(p) for p in procs]
     for rc, _, err in results:
         assert rc == 0, err[-3000:]
@@ -107,19 +110,17 @@ def test_two_processes_train_like_one(data, tmp_path):
         assert summary == {"process": rank, "processes": 2, "devices": 2, "step": 4}
         assert f"process {rank}/2" in err  # every process logs where it is
     assert "landmarks: step 4/4" in results[1][2]  # the second process logs its progress
-    for d, p in refs.items():
-        rc, _, err = _finish(p)
-        assert rc == 0, err[-3000:]
+    rc, _, err = _finish(ref)
+    assert rc == 0, err[-3000:]
     def losses(run):
         return [json.loads(line)["loss"] for line in (tmp_path / run / "metrics.jsonl").read_text().splitlines()]
 
     two = np.load(tmp_path / "two" / "params.npy")
-    for d in (2, 1):
-        np.testing.assert_allclose(losses("two"), losses(f"one{d}"), rtol=1e-5)
-        # Adam moves each parameter by ~lr = 1e-3 a step whatever its gradient's size, so
-        # float noise in tiny gradients shows at ~1e-6 (measured: 2.9e-6 at most against
-        # one process on two devices); another batch split would differ by ~1e-3.
-        np.testing.assert_allclose(two, np.load(tmp_path / f"one{d}" / "params.npy"), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(losses("two"), losses("one"), rtol=1e-5)
+    # Adam moves each parameter by ~lr = 1e-3 a step whatever its gradient's size, so float
+    # noise in tiny gradients shows at ~1e-6 (measured: 2.9e-6 at most against one process on
+    # two devices); another batch split would differ by ~1e-3.
+    np.testing.assert_allclose(two, np.load(tmp_path / "one" / "params.npy"), rtol=1e-4, atol=1e-5)
     assert len(set(losses("two"))) == 4  # the steps changed the parameters
     # Process 0 alone wrote the metrics (one line per step) and the checkpoints (steps 2, 4).
     lines = (tmp_path / "two" / "metrics.jsonl").read_text().splitlines()

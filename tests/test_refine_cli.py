@@ -38,11 +38,13 @@ def test_round_trip(corr, tmp_path, capsys):
         assert np.degrees(rot).max() < 3.0
         q_init, t_init = res["q_init"], res["t_init"]
     assert not list(out.parent.glob(".*tmp*"))  # written atomically, nothing left behind
-    # Given initial poses, RANSAC does not run: the initial poses come back unchanged.
+    # Given initial poses, RANSAC does not run: the initial poses come back unchanged (the
+    # same config: the compiled refinement is reused).
     path2 = tmp_path / "with_init.npz"
     with np.load(path) as d:
         np.savez(path2, **dict(d), q_init=q_init, t_init=t_init)
-    assert refine.main(["--input", str(path2), "--output", str(tmp_path / "p2.npz"), "--set", "max_lm_steps=8"]) == 0
+    assert refine.main(["--input", str(path2), "--output", str(tmp_path / "p2.npz"), "--config", str(config),
+                        "--set", "t_max=6", "--set", "pose.delta0=4"]) == 0
     with np.load(tmp_path / "p2.npz") as res2:
         np.testing.assert_array_equal(res2["q_init"], q_init)
 
