@@ -34,6 +34,7 @@ model:
   init: official
   dtype: float32
   conv_path: xla
+  up2_path: auto
 heatmaps:
   input_size: 768
   margin: 1.25
@@ -67,6 +68,7 @@ detector:
     init: official
     dtype: float32
     conv_path: xla
+    up2_path: auto
   train:
     seed: 0
     fold: 1

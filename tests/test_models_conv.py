@@ -1,6 +1,7 @@
-"""The CPU convolution path (model.conv_path): the same maths as XLA's convolutions, in the
-values and in every gradient."""
+"""The CPU convolution paths (model.conv_path, model.up2_path): the same maths as XLA's
+convolutions, in the values and in every gradient."""
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,7 +11,14 @@ from jax import lax
 from jaxpose.config import load_config
 from jaxpose.errors import JaxposeInputError
 from jaxpose.models import build_hrnet, hrnet_small, init_variables
-from jaxpose.models.conv import conv_function, cpu_conv_general_dilated, use_cpu_path
+from jaxpose.models.conv import (
+    ConvTranspose,
+    conv_function,
+    conv_transpose_up2,
+    cpu_conv_general_dilated,
+    use_cpu_path,
+    use_subpixel,
+)
 
 DN = ("NHWC", "HWIO", "NHWC")
 
@@ -80,3 +88,49 @@ def test_hrnet_train_gradients_equal_on_both_paths(head):
     np.testing.assert_allclose(l_cpu, l_xla, rtol=1e-12)
     for a, b in zip(jax.tree.leaves((g_cpu, bs_cpu)), jax.tree.leaves((g_xla, bs_xla))):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("kernel", [3, 4])
+@pytest.mark.parametrize("shape", [(2, 5, 7, 3), (1, 8, 8, 4)])
+def test_subpixel_up2_and_its_gradients_equal_the_transposed_conv(kernel, shape):
+    rng = np.random.default_rng(kernel)
+    x = jnp.asarray(rng.normal(size=shape))
+    w = jnp.asarray(rng.normal(size=(kernel, kernel, shape[-1], 5)))
+    target = jnp.asarray(rng.normal(size=(shape[0], 2 * shape[1], 2 * shape[2], 5)))
+
+    def loss(subpixel, x, w):
+        return jnp.sum(jnp.sin(conv_transpose_up2(x, w, subpixel)) * target)
+
+    ref = jax.value_and_grad(lambda x, w: loss(False, x, w), argnums=(0, 1))(x, w)
+    got = jax.value_and_grad(lambda x, w: loss(True, x, w), argnums=(0, 1))(x, w)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    assert "lhs_dilation=(1, 1)" in str(jax.make_jaxpr(lambda x: conv_transpose_up2(x, w, True))(x))
+
+
+def test_up2_layer_has_flax_conv_transposes_parameters():
+    """Checkpoints of either path load in the other: the parameters (and their initial
+    values) are flax nn.ConvTranspose's."""
+    x = jnp.ones((1, 4, 4, 3))
+    ours = ConvTranspose(5, 4, path="subpixel").init(jax.random.key(0), x)
+    flax_own = nn.ConvTranspose(5, (4, 4), (2, 2), padding=((2, 2), (2, 2))).init(jax.random.key(0), x)
+    assert jax.tree.map(jnp.shape, ours) == jax.tree.map(jnp.shape, flax_own)
+    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(flax_own)):
+        np.testing.assert_array_equal(a, b)
+    # The xla path is flax's own computation (HRNet passes its dtype to both).
+    np.testing.assert_array_equal(ConvTranspose(5, 4, path="xla").apply(flax_own, x), nn.ConvTranspose(
+        5, (4, 4), (2, 2), padding=((2, 2), (2, 2)), dtype=jnp.float32).apply(flax_own, x))
+
+
+@pytest.mark.parametrize("path, subpixel", [("subpixel", True), ("xla", False), ("auto", jax.default_backend() == "cpu")])
+def test_up2_path_setting(path, subpixel):
+    assert use_subpixel(path) is subpixel
+    model = build_hrnet(load_config(None, ["model.head=concat", "model.upsample=1", f"model.up2_path={path}"]).model, 3)
+    assert model.up2_path == path
+
+
+def test_bad_up2_path_is_an_error_naming_the_field():
+    with pytest.raises(ValueError, match="up2_path 'gpu'"):
+        use_subpixel("gpu")
+    with pytest.raises(JaxposeInputError, match="up2_path"):
+        load_config(None, ["model.up2_path=gpu"])

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from jaxpose.models import hrnet_small, init_variables
-from jaxpose.models.hrnet import ConvBN, HRNet, up2_padding
+from jaxpose.models.conv import ConvTranspose
+from jaxpose.models.hrnet import ConvBN, HRNet
 
 
 def _n_params(tree) -> int:
@@ -57,9 +58,10 @@ def _pytorch_conv_transpose(x, weight, output_padding):
     return out
 
 
+@pytest.mark.parametrize("path", ["xla", "subpixel"])
 @pytest.mark.parametrize("kernel", [3, 4])  # the full head's, the upsample option's
-def test_up2_is_pytorch_conv_transpose(kernel):
-    layer = nn.ConvTranspose(3, (kernel, kernel), (2, 2), padding=(up2_padding(kernel),) * 2)
+def test_up2_is_pytorch_conv_transpose(kernel, path):
+    layer = ConvTranspose(3, kernel, path=path)
     x = jax.random.normal(jax.random.key(0), (1, 5, 6, 2))
     v = layer.init(jax.random.key(1), x)
     y = np.asarray(layer.apply(v, x))[0] - np.asarray(v["params"]["bias"])
@@ -69,15 +71,17 @@ def test_up2_is_pytorch_conv_transpose(kernel):
     np.testing.assert_allclose(y, expected, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("path", ["xla", "subpixel"])
 @pytest.mark.parametrize("i", [0, 3, 7])
-def test_full_head_upsampling_keeps_a_point_at_twice_its_index(i):
+def test_full_head_upsampling_keeps_a_point_at_twice_its_index(i, path):
     # Input pixel i spreads over output pixels 2i - 1 .. 2i + 1 (clipped at the border), its
     # centre tap on 2i: the alignment of the stride-2 convs (output j reads input 2j), so the
     # two transposed convs map 1/4-resolution pixel j back to input pixel 4j.
-    layer = nn.ConvTranspose(1, (3, 3), (2, 2), padding=(up2_padding(3),) * 2, use_bias=False)
+    layer = ConvTranspose(1, 3, path=path)
     x = jnp.zeros((1, 8, 8, 1)).at[0, i, i, 0].set(1.0)
-    ones = layer.apply({"params": {"kernel": jnp.ones((3, 3, 1, 1))}}, x)[0, :, :, 0]
-    centre = layer.apply({"params": {"kernel": jnp.zeros((3, 3, 1, 1)).at[1, 1].set(1.0)}}, x)[0, :, :, 0]
+    apply = lambda kernel: layer.apply({"params": {"kernel": kernel, "bias": jnp.zeros(1)}}, x)[0, :, :, 0]
+    ones = apply(jnp.ones((3, 3, 1, 1)))
+    centre = apply(jnp.zeros((3, 3, 1, 1)).at[1, 1].set(1.0))
     assert ones.shape == (16, 16)
     rows = np.flatnonzero(np.asarray(ones).any(axis=1))
     assert list(rows) == [r for r in (2 * i - 1, 2 * i, 2 * i + 1) if r >= 0]

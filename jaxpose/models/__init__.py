@@ -28,6 +28,7 @@ def build_hrnet(cfg: "ModelConfig", n_out: int) -> HRNet:
         upsample=cfg.upsample,
         dtype=jnp.dtype(cfg.dtype),
         conv_path=cfg.conv_path,
+        up2_path=cfg.up2_path,
     )
 
 

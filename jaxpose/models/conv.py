@@ -9,18 +9,31 @@ isolation. The maths is the same; only XLA's formulation differs. Other convolut
 XLA's own (3x3 kernel gradients as sums of shifted matmuls were 1.2-14x slower). In whole
 train steps the gain did not show (0.82x / 0.88x, see ModelConfig.conv_path), so XLA's own
 convolutions stay the default.
+
+The head's stride-2 transposed convs (``model.up2_path``): XLA's CPU backend computes the
+kernel gradient of an input-dilated convolution as one generic dilated convolution (12% of
+the quick landmark step in the profile). The same layer is a stride-1 3x3 convolution to the
+four output phases (each output pixel (2a + r, 2b + s) sums the input pixels a - 1 .. a + 1,
+b - 1 .. b + 1 through the kernel taps of parity (r, s)), then a depth-to-space; its value and
+gradients are a few times faster there (head shape, value and both gradients: 45 -> 7 ms).
+The parameters stay the transposed conv's kernel and bias, so checkpoints load either way.
 """
 
 from __future__ import annotations
 
 from typing import Literal
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from flax.linen.dtypes import promote_dtype
 from jax import lax
+from jaxtyping import Array, Float
 
 ConvPath = Literal["auto", "xla", "cpu"]
 CONV_PATHS = ("auto", "xla", "cpu")
+Up2Path = Literal["auto", "xla", "subpixel"]
+UP2_PATHS = ("auto", "xla", "subpixel")
 
 
 def use_cpu_path(path: str) -> bool:
@@ -63,3 +76,79 @@ def cpu_conv_general_dilated(
 def conv_function(path: str):
     """The ``conv_general_dilated`` that ``nn.Conv`` should use on ``path``."""
     return cpu_conv_general_dilated if use_cpu_path(path) else lax.conv_general_dilated
+
+
+def use_subpixel(path: str) -> bool:
+    """``subpixel``: yes; ``xla``: no; ``auto``: when the default backend is the CPU."""
+    if path not in UP2_PATHS:
+        raise ValueError(f"up2_path {path!r}: expected one of {list(UP2_PATHS)}")
+    return path == "subpixel" or (path == "auto" and jax.default_backend() == "cpu")
+
+
+def up2_padding(kernel: int) -> tuple[int, int]:
+    """lax padding of the dilated input for PyTorch's ConvTranspose2d(kernel, stride 2,
+    padding 1, output_padding 4 - kernel), kernel 3 or 4: (k - 1 - p, k - 1 - p + output_padding).
+    The output side is exactly twice the input's; input pixel i reaches output pixels
+    2i - 1 .. 2i + kernel - 2 (with kernel 3 centred on 2i, as the stride-2 convs read input
+    pixel 2j for output j). The flax kernel is PyTorch's weight flipped in h and w."""
+    if kernel not in (3, 4):
+        raise ValueError(f"transposed-conv kernel {kernel!r}: 3 (output_padding 1) or 4 (output_padding 0)")
+    return kernel - 2, 2
+
+
+def subpixel_kernel(kernel: Float[Array, "k k i o"]) -> Float[Array, "3 3 i o4"]:
+    """The 3x3 kernel of the stride-1 conv equal to the stride-2 transposed conv of ``kernel``
+    (`up2_padding`), its output channels ordered (row phase, column phase, channel). Output
+    pixel 2a + r of the transposed conv reads input pixel a + d through tap 2d + low - r."""
+    k, low = kernel.shape[0], up2_padding(kernel.shape[0])[0]
+    zero = jnp.zeros_like(kernel[0, 0])
+
+    def tap(d: int, r: int) -> int | None:
+        i = 2 * d + low - r
+        return i if 0 <= i < k else None
+
+    rows = []
+    for dy in (-1, 0, 1):
+        cols = []
+        for dx in (-1, 0, 1):
+            phases = [
+                zero if tap(dy, ry) is None or tap(dx, rx) is None else kernel[tap(dy, ry), tap(dx, rx)]
+                for ry in (0, 1) for rx in (0, 1)
+            ]
+            cols.append(jnp.stack(phases, axis=1))  # (i, 4, o)
+        rows.append(jnp.stack(cols))
+    w = jnp.stack(rows)  # (3, 3, i, 4, o)
+    return w.reshape(3, 3, kernel.shape[2], 4 * kernel.shape[3])
+
+
+def conv_transpose_up2(x: Float[Array, "b h w i"], kernel: Float[Array, "k k i o"], subpixel: bool) -> Float[Array, "b h2 w2 o"]:
+    """The stride-2 transposed conv (flax ``nn.ConvTranspose`` with `up2_padding`) of x: XLA's
+    input-dilated convolution, or the same map as a stride-1 conv and a depth-to-space."""
+    if not subpixel:
+        pad = up2_padding(kernel.shape[0])
+        return lax.conv_transpose(x, kernel, (2, 2), (pad, pad), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    y = lax.conv_general_dilated(x, subpixel_kernel(kernel), (1, 1), ((1, 1), (1, 1)),
+                                 dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    b, h, w, _ = y.shape
+    o = kernel.shape[-1]
+    return y.reshape(b, h, w, 2, 2, o).transpose(0, 1, 3, 2, 4, 5).reshape(b, 2 * h, 2 * w, o)
+
+
+class ConvTranspose(nn.Module):
+    """The head's stride-2 transposed conv with bias (flax ``nn.ConvTranspose(features,
+    (kernel, kernel), 2, padding=up2_padding(kernel))``: the same parameters, names and
+    initialisers, hence the class name, so parameter paths stay ``ConvTranspose_i``), computed
+    by `conv_transpose_up2` on ``path``."""
+
+    features: int
+    kernel: int = 4
+    dtype: jnp.dtype = jnp.float32
+    path: Up2Path = "auto"
+
+    @nn.compact
+    def __call__(self, x: Float[Array, "b h w i"]) -> Float[Array, "b h2 w2 o"]:
+        shape = (self.kernel, self.kernel, x.shape[-1], self.features)
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), shape, jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        x, kernel, bias = promote_dtype(x, kernel, bias, dtype=self.dtype)
+        return conv_transpose_up2(x, kernel, use_subpixel(self.path)) + bias

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from jaxpose.models.conv import ConvPath, conv_function
+from jaxpose.models.conv import ConvPath, ConvTranspose, Up2Path, conv_function
 
 BN_MOMENTUM = 0.9
 BN_EPSILON = 1e-5
@@ -141,17 +141,6 @@ def check_upsample(head: str, upsample: int) -> None:
         raise ValueError(f"upsample = {upsample!r}: must be >= 0, and 0 with head 'full' (which has its own two)")
 
 
-def up2_padding(kernel: int) -> tuple[int, int]:
-    """lax padding of the dilated input for PyTorch's ConvTranspose2d(kernel, stride 2,
-    padding 1, output_padding 4 - kernel), kernel 3 or 4: (k - 1 - p, k - 1 - p + output_padding).
-    The output side is exactly twice the input's; input pixel i reaches output pixels
-    2i - 1 .. 2i + kernel - 2 (with kernel 3 centred on 2i, as the stride-2 convs read input
-    pixel 2j for output j). The flax kernel is PyTorch's weight flipped in h and w."""
-    if kernel not in (3, 4):
-        raise ValueError(f"transposed-conv kernel {kernel!r}: 3 (output_padding 1) or 4 (output_padding 0)")
-    return kernel - 2, 2
-
-
 def check_head_channels(head_channels: int) -> None:
     """ValueError unless ``head_channels`` >= 2 (the full head's middle layer has half)."""
     if not head_channels >= 2:
@@ -176,6 +165,8 @@ class HRNet(nn.Module):
     dtype: jnp.dtype = jnp.float32
     # 1x1 convs as matmuls (jaxpose.models.conv); see ModelConfig.conv_path.
     conv_path: ConvPath = "xla"
+    # The head's transposed convs as stride-1 convs (jaxpose.models.conv); see ModelConfig.up2_path.
+    up2_path: Up2Path = "auto"
 
     @nn.compact
     def __call__(self, x: Float[Array, "b h w c"], train: bool = False) -> Float[Array, "b ho wo k"]:
@@ -224,7 +215,7 @@ class HRNet(nn.Module):
         return out
 
     def _up2(self, features: int, x, kernel: int = 4):
-        return nn.ConvTranspose(features, (kernel, kernel), (2, 2), padding=(up2_padding(kernel),) * 2, dtype=self.dtype)(x)
+        return ConvTranspose(features, kernel, dtype=self.dtype, path=self.up2_path)(x)
 
 
 def hrnet_small(n_out: int, width: int = 8, **kwargs) -> HRNet:

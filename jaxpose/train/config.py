@@ -31,6 +31,11 @@ class ModelConfig:
     # whole train steps measured 0.82x (landmark net) / 0.88x (detector) with cpu, interleaved
     # (bench_train --train-step --conv-paths xla,cpu, quick config, load ~18: noisy).
     conv_path: Literal["auto", "xla", "cpu"] = "xla"
+    # The head's stride-2 transposed convs: subpixel computes each as a stride-1 3x3 conv and a
+    # depth-to-space (the same maths, parameters and checkpoints; value and gradients at the
+    # quick landmark net's head 45 -> 7 ms a step on this CPU, jaxpose.models.conv); xla: XLA's
+    # input-dilated conv; auto: subpixel on the CPU backend, xla elsewhere.
+    up2_path: Literal["auto", "xla", "subpixel"] = "auto"
 
     def __post_init__(self):
         if not self.stem_channels >= 1:
@@ -140,9 +145,9 @@ class DetectorConfig:
         return (self.input_size, self.input_size if self.input_height is None else self.input_height)
 
 
-# Changing these between a run and its resume does not change the trained weights (conv_path:
-# the same maths, up to float rounding).
+# Changing these between a run and its resume does not change the trained weights (conv_path,
+# up2_path: the same maths, up to float rounding).
 RUNTIME_FIELDS = (
     "checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop", "candidates", "candidate_min_ratio",
-    "conv_path",
+    "conv_path", "up2_path",
 )
