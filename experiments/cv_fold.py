@@ -21,9 +21,15 @@ stage it reached; training resumes from its last checkpoint):
 ``--fold all`` runs every fold into ``<out>/fold<k>`` and aggregates them in ``<out>``.
 The last stdout line is the fold's (or the aggregate's) metrics as JSON.
 
+On one host the landmark net trains in a second thread while the detector trains (its
+training needs only the ground truth; its predictions wait for the detector's boxes): each
+train step leaves part of the cores idle (quick config, 2-core CPU: 40 landmark and 10
+detector steps took 1.08-1.41x less time together than one after the other, beside other
+jobs). Every net is a function of its own config and seeds either way. ``--sequential-training`` trains one after the other.
+
 ``--distributed``: one process per host (or GPU), ``--out`` on a shared file system. All
-train the two nets together; process 0 alone runs the other stages and writes every file,
-the others wait for it between stages (``--barrier-timeout``).
+train the two nets together, one after the other; process 0 alone runs the other stages and
+writes every file, the others wait for it between stages (``--barrier-timeout``).
 """
 
 from __future__ import annotations
@@ -33,8 +39,11 @@ import dataclasses
 import json
 import logging
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -142,12 +151,51 @@ def stage_detector(cfg, ds, truth, train_idx, held, run_dir: Path, progress: boo
     return {**iou_report(truth.boxes[held][valid], boxes[valid]), "skipped_images": int((~valid).sum())}
 
 
-def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, progress: bool) -> dict:
+def train_landmark_net(cfg, ds, points, truth, train_idx, run_dir: Path, progress: bool, on_step=None):
+    """The landmark net's training (resumed from its checkpoints; returns at once if finished)."""
+    task = landmark_task(ds, points, cfg, truth)
+    return train(task, cfg.train, train_idx, run_dir / "landmark_net", config=sections(cfg, LANDMARK_SECTIONS),
+                 resume=True, progress=progress, on_step=on_step)
+
+
+class _Stopped(Exception):
+    """The landmark net's training thread was asked to stop."""
+
+
+class BackgroundTraining:
+    """``train(on_step)`` in a thread: `join` returns its result (or raises its error), `stop`
+    ends it at its next step (its checkpoints stay, for the resume)."""
+
+    def __init__(self, train_fn: Callable):
+        self._stop = threading.Event()
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="landmark_net")
+        self._future = self._pool.submit(train_fn, self._check)
+
+    def _check(self, step: int) -> None:
+        if self._stop.is_set():
+            raise _Stopped
+
+    def join(self):
+        try:
+            return self._future.result()
+        finally:
+            self._pool.shutdown()
+
+    def stop(self) -> None:
+        self._stop.set()
+        try:
+            self.join()
+        except _Stopped:
+            pass
+        except Exception:  # the error being raised is the caller's; this one is logged
+            _log.exception("the landmark net's training failed as well")
+
+
+def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, progress: bool, trained=None) -> dict:
+    """``trained()``: the state of a training that ran beside the detector (waits for it)."""
     with np.load(run_dir / "boxes.npz") as f:
         held_boxes, box_valid = f["boxes"], f["valid"]
-    task = landmark_task(ds, points, cfg, truth)
-    state = train(task, cfg.train, train_idx, run_dir / "landmark_net", config=sections(cfg, LANDMARK_SECTIONS),
-                  resume=True, progress=progress)
+    state = trained() if trained is not None else train_landmark_net(cfg, ds, points, truth, train_idx, run_dir, progress)
     boxes = np.array(truth.boxes, copy=True)
     boxes[held] = np.where(box_valid[:, None], held_boxes, truth.boxes[held])
     candidates = cfg.heatmaps.candidates > 1
@@ -308,7 +356,9 @@ def write_report(run_dir: Path, metrics: dict, title: str) -> None:
 # --- one fold, all folds ----------------------------------------------------------------------
 
 
-def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True) -> dict:
+def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True, together: bool = True) -> dict:
+    """One fold's stages (module docstring); ``together``: the landmark net trains beside the
+    detector on a single host."""
     check_config(cfg, fold)
     cfg = dataclasses.replace(
         cfg,
@@ -327,9 +377,24 @@ def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True) -> di
     points = np.asarray(read_landmarks(run_dir / "landmarks.json").points)
     runner.run("ground_truth", lambda: stage_ground_truth(ds, points, cfg, run_dir))
     truth = load_truth(run_dir)
-    runner.run("detector", lambda: stage_detector(cfg, ds, truth, train_idx, held, run_dir, progress), everywhere=True)
+    # The landmark net trains beside the detector (module docstring): the detector stage's time
+    # is then both trainings' overlap, the landmark_net stage's the rest of its own and its
+    # predictions.
+    beside = None
+    if together and jax.process_count() == 1 and not runner.done("detector") and not runner.done("landmark_net"):
+        beside = BackgroundTraining(
+            lambda on_step: train_landmark_net(cfg, ds, points, truth, train_idx, run_dir, progress, on_step)
+        )
+    try:
+        runner.run("detector", lambda: stage_detector(cfg, ds, truth, train_idx, held, run_dir, progress), everywhere=True)
+    except BaseException:
+        if beside is not None:
+            beside.stop()
+        raise
     runner.run(
-        "landmark_net", lambda: stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir, progress),
+        "landmark_net",
+        lambda: stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir, progress,
+                                   trained=beside.join if beside is not None else None),
         everywhere=True,
     )
     runner.run("init", lambda: stage_init(cfg, ds, points, run_dir))
@@ -356,8 +421,8 @@ def _check_run_config(cfg: Config, run_dir: Path) -> None:
         raise JaxposeInputError(f"{run_dir} was run with another config ({', '.join(diff)}); use another --out")
 
 
-def run_all(cfg: Config, run_dir: Path, progress: bool = True) -> dict:
-    per_fold = [run_fold(cfg, f, run_dir / f"fold{f}", progress) for f in range(1, cfg.data.n_folds + 1)]
+def run_all(cfg: Config, run_dir: Path, progress: bool = True, together: bool = True) -> dict:
+    per_fold = [run_fold(cfg, f, run_dir / f"fold{f}", progress, together) for f in range(1, cfg.data.n_folds + 1)]
     n = np.array([m["n_images"] for m in per_fold], float)
 
     def pooled(section: str, key: str):
@@ -391,6 +456,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fold", default="1", help="held-out fold, 1..data.n_folds, or 'all'")
     parser.add_argument("--out", default="runs/quick", help="run folder")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    parser.add_argument(
+        "--sequential-training", action="store_true",
+        help="train the landmark net after the detector, not beside it (the same nets; slower)",
+    )
     distributed.add_arguments(parser)
     args = parse_args(parser, argv)
     jax.config.update("jax_enable_x64", True)
@@ -399,12 +468,12 @@ def main(argv: list[str] | None = None) -> int:
         distributed.initialize(args)
         cfg = load_config(args.config, args.overrides)
         if args.fold == "all":
-            return run_all(cfg, Path(args.out), not args.no_progress)
+            return run_all(cfg, Path(args.out), not args.no_progress, not args.sequential_training)
         try:
             fold = int(args.fold)
         except ValueError:
             raise JaxposeInputError(f"--fold {args.fold!r}: expected a fold number or 'all'") from None
-        return run_fold(cfg, fold, Path(args.out), not args.no_progress)
+        return run_fold(cfg, fold, Path(args.out), not args.no_progress, not args.sequential_training)
 
     return run_and_report(job)
 

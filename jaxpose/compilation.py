@@ -72,6 +72,12 @@ class CompileStats:
     cache_hits: int = 0
     cache_misses: int = 0
     per_function: dict[str, int] = dataclasses.field(default_factory=dict)
+    # JAX compiles in the thread that calls: two trainings in two threads see their own.
+    per_thread: dict[int, int] = dataclasses.field(default_factory=dict)
+
+    def in_this_thread(self) -> int:
+        """Compilations made by the calling thread."""
+        return self.per_thread.get(threading.get_ident(), 0)
 
     def summary(self) -> str:
         top = sorted(self.per_function.items(), key=lambda kv: -kv[1])[:5]
@@ -96,6 +102,8 @@ def _on_duration(event: str, duration: float, **kwargs) -> None:
         STATS.seconds += duration
         name = str(kwargs.get("fun_name", "?"))
         STATS.per_function[name] = STATS.per_function.get(name, 0) + 1
+        thread = threading.get_ident()
+        STATS.per_thread[thread] = STATS.per_thread.get(thread, 0) + 1
 
 
 def _on_event(event: str, **kwargs) -> None:
@@ -114,6 +122,16 @@ def count_compilations() -> CompileStats:
         jax.monitoring.register_event_listener(_on_event)
         _listening = True
     return STATS
+
+
+def _log_summary() -> None:
+    # At exit a handler's stream may be closed already (pytest's capture): then nothing is
+    # printed, rather than logging's "--- Logging error ---" traceback.
+    raise_exceptions, logging.raiseExceptions = logging.raiseExceptions, False
+    try:
+        logger.info("%s", STATS.summary())
+    finally:
+        logging.raiseExceptions = raise_exceptions
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -135,6 +153,6 @@ def configure(args: argparse.Namespace) -> str | None:
     count_compilations()
     logger.info("XLA compilation cache: %s", directory or "off")
     if not _summary_at_exit:
-        atexit.register(lambda: logger.info("%s", STATS.summary()))
+        atexit.register(_log_summary)
         _summary_at_exit = True
     return directory

@@ -79,6 +79,33 @@ def test_counter_sees_each_new_compilation_once():
     assert "jit(<lambda>) x2" in report["summary"]
 
 
+def test_each_thread_sees_its_own_compilations():
+    """cv_fold trains two nets in two threads: each train loop's recompile check counts only
+    the compilations of its own thread."""
+    import threading
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxpose import compilation
+
+    stats = compilation.count_compilations()
+    here = stats.in_this_thread()
+    seen = {}
+
+    def elsewhere():
+        before = stats.in_this_thread()
+        jax.jit(lambda x: jnp.sin(x) * 3.25)(np.ones(7)).block_until_ready()  # a new program
+        seen["after"], seen["before"] = stats.in_this_thread(), before
+
+    thread = threading.Thread(target=elsewhere)
+    thread.start()
+    thread.join()
+    assert seen["after"] > seen["before"]
+    assert stats.in_this_thread() == here
+
+
 SCRIPT = """
 import json, sys
 import jax, jax.numpy as jnp

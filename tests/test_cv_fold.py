@@ -117,6 +117,54 @@ def test_refined_poses_score_against_the_labels(killed_then_resumed):
     assert got["S"] == pytest.approx(m["refined"]["S"])
 
 
+def test_the_net_trained_beside_the_detector_is_the_one_trained_alone(killed_then_resumed):
+    """The fixture's run trained the landmark net in a thread beside the detector; trained
+    alone (as with --sequential-training) it has the same parameters, bit for bit."""
+    import dataclasses
+
+    import jax
+
+    from jaxpose.config import load_config
+    from jaxpose.data import fold_indices, open_split
+    from jaxpose.landmarks import read_landmarks
+
+    tmp, args, _, _ = killed_then_resumed
+    cfg = load_config(args[1], [])
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, fold=2))
+    ds = open_split(tmp / "synthetic", "train")
+    train_idx, _ = fold_indices(len(ds), 2)
+    points = np.asarray(read_landmarks(tmp / "run" / "landmarks.json").points)
+    truth = cv_fold.load_truth(tmp / "run")
+    beside = cv_fold.train_landmark_net(cfg, ds, points, truth, train_idx, tmp / "run", False)  # its last checkpoint
+    alone = cv_fold.train_landmark_net(cfg, ds, points, truth, train_idx, tmp / "alone", False)
+    assert int(alone.step) == int(beside.step) > 0
+    for a, b in zip(jax.tree.leaves((alone.params, alone.batch_stats)), jax.tree.leaves((beside.params, beside.batch_stats))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_background_training_stops_at_its_next_step_and_passes_errors_on():
+    steps = []
+
+    def endless(on_step):
+        while True:
+            steps.append(len(steps))
+            on_step(len(steps))
+
+    background = cv_fold.BackgroundTraining(endless)
+    while not steps:
+        pass
+    background.stop()  # returns: the thread ended at its next step
+    n = len(steps)
+    assert n >= 1 and len(steps) == n
+
+    def failing(on_step):
+        raise FloatingPointError("diverged")
+
+    with pytest.raises(FloatingPointError, match="diverged"):
+        cv_fold.BackgroundTraining(failing).join()
+    assert cv_fold.BackgroundTraining(lambda on_step: "state").join() == "state"
+
+
 @pytest.mark.parametrize("fold", ["0", "7", "x"])
 def test_bad_fold_is_an_error_before_anything_runs(tmp_path, fold, capsys):
     args = tiny_args(tmp_path, tmp_path / "synthetic") + ["--fold", fold, "--out", str(tmp_path / "run")]

@@ -126,11 +126,11 @@ def train(
         compiles = compilation.count_compilations()
         bar = tqdm(total=total, initial=start, desc=task.name, disable=not (progress and is_writer()), unit="step")
         for batch in loader.iterate(start, total):
-            t0, compiled_before = time.perf_counter(), compiles.compiles
+            t0, compiled_before = time.perf_counter(), compiles.in_this_thread()
             new_state, loss = step_fn(state, put_batch(batch.arrays, mesh), key)
             loss = float(loss)  # waits for the step: the time is the step's alone
             step_seconds = time.perf_counter() - t0
-            if batch.step > start and compiles.compiles > compiled_before:
+            if batch.step > start and compiles.in_this_thread() > compiled_before:
                 # Only the first step should compile; a later one means shapes or dtypes changed.
                 logger.warning("%s: the train step recompiled at step %d (%.1f s)", task.name, batch.step + 1, step_seconds)
             elif batch.step == start:
