@@ -25,10 +25,12 @@ On one host the landmark net trains in a second thread while the detector trains
 training needs only the ground truth; its predictions wait for the detector's boxes): each
 train step leaves part of the cores idle (quick config, 2-core CPU: 40 landmark and 10
 detector steps took 1.08-1.41x less time together than one after the other, beside other
-jobs). Every net is a function of its own config and seeds either way. ``--sequential-training`` trains one after the other.
+jobs). Every net is a function of its own config and seeds either way. An error in one
+training is raised once both have stopped. ``--sequential-training`` trains one after the
+other.
 
-``--distributed``: one process per host (or GPU), ``--out`` on a shared file system. All
-train the two nets together, one after the other; process 0 alone runs the other stages and
+``--distributed``: one process per host (or GPU), ``--out`` on a shared file system. Every
+process trains the two nets, one after the other; process 0 alone runs the other stages and
 writes every file, the others wait for it between stages (``--barrier-timeout``).
 """
 
@@ -178,6 +180,9 @@ class BackgroundTraining:
     def join(self):
         try:
             return self._future.result()
+        except KeyboardInterrupt:
+            self._stop.set()  # the thread ends at its next step, which the shutdown waits for
+            raise
         finally:
             self._pool.shutdown()
 
