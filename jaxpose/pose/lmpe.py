@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import functools
 import operator
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -45,7 +46,7 @@ from jaxpose.geometry import (
     rotvec_to_rotmat,
 )
 from jaxpose.pose.config import RefineConfig
-from jaxpose.pose.normal_cholesky import NormalCholesky, cho_solve_entries, cholesky_entries
+from jaxpose.pose.normal_cholesky import cho_solve_entries, cholesky_entries
 
 MIN_DEPTH = 1e-6
 PENALTY_PX = 1e6
@@ -222,6 +223,12 @@ def _tolerances(config: RefineConfig, dtype) -> tuple[float, float]:
     return max(config.rtol, floor), max(config.atol, floor)
 
 
+def _symmetric(upper: dict) -> Float[Array, "6 6"]:
+    """The symmetric 6 x 6 matrix of its upper triangle's entries, {(k, m): entry} for k <= m:
+    21 reductions over the points instead of 36."""
+    return jnp.stack([jnp.stack([upper[min(k, m), max(k, m)] for m in range(6)]) for k in range(6)])
+
+
 def _newton_system(y: Float[Array, 6], args) -> tuple[Float[Array, 6], Float[Array, "6 6"]]:
     """Gradient and curvature of the round's objective 0.5 sum_i w_i rho(s_i): g = sum w rho' J^T r
     and H = sum w J^T (rho' I + 2 rho'' r r^T) J with J = dr_i/dy (Ceres' robust-loss curvature,
@@ -239,11 +246,10 @@ def _newton_system(y: Float[Array, 6], args) -> tuple[Float[Array, 6], Float[Arr
     J = [[d / depth for d in depth_dr_domega[i] + depth_dr_dP[i]] for i in range(2)]  # J[c][k]
     g = jnp.stack([jnp.sum(w * rho1 * (ru * J[0][k] + rv * J[1][k])) for k in range(6)])
     rJ = [ru * J[0][k] + rv * J[1][k] for k in range(6)]
-    H = jnp.stack([
-        jnp.stack([jnp.sum(w * (rho1 * (J[0][k] * J[0][m] + J[1][k] * J[1][m]) + 2 * rho2 * rJ[k] * rJ[m]))
-                   for m in range(6)])
-        for k in range(6)
-    ])
+    H = _symmetric({
+        (k, m): jnp.sum(w * (rho1 * (J[0][k] * J[0][m] + J[1][k] * J[1][m]) + 2 * rho2 * rJ[k] * rJ[m]))
+        for k in range(6) for m in range(k, 6)
+    })
     return g, H
 
 
@@ -269,27 +275,104 @@ def polish(y0: Float[Array, 6], args, config: RefineConfig) -> tuple[Float[Array
     lengths = jnp.asarray(POLISH_STEP_LENGTHS, y0.dtype)
 
     def step(carry):
-        y, converged, stuck, k = carry
+        y, loss, converged, stuck, k = carry
         g, H = _newton_system(y, args)
         d = -cho_solve_entries(cholesky_entries(H), g)
         d = jnp.where(jnp.all(jnp.isfinite(d)), d, 0.0)
         losses = jax.vmap(lambda s: _robust_loss(y + s * d, args))(lengths)
-        lower = losses < _robust_loss(y, args)
-        s = lengths[jnp.argmax(lower)]
+        lower = losses < loss
+        best = jnp.argmax(lower)
+        s = lengths[best]
         done = converged | stuck
         small = jnp.all(jnp.abs(s * d) <= atol + rtol * jnp.abs(y))
-        y = jnp.where(done | ~jnp.any(lower), y, y + s * d)
-        return y, converged | (~stuck & small), stuck | ~jnp.any(lower), k + 1
+        move = ~done & jnp.any(lower)
+        y, loss = jnp.where(move, y + s * d, y), jnp.where(move, losses[best], loss)
+        return y, loss, converged | (~stuck & small), stuck | ~jnp.any(lower), k + 1
 
-    start = (y0, jnp.asarray(False), jnp.asarray(False), jnp.asarray(0))
+    # The loss at the current point is carried: the accepted step's line-search value.
+    start = lambda args: (y0, _robust_loss(y0, args), jnp.asarray(False), jnp.asarray(False), jnp.asarray(0))
     if config.adjoint == "implicit":
         args = jax.lax.stop_gradient(args)
-        y, converged, _, _ = jax.lax.while_loop(
-            lambda c: ~(c[1] | c[2]) & (c[3] < config.polish_steps), step, jax.lax.stop_gradient(start)
+        y, _, converged, _, _ = jax.lax.while_loop(
+            lambda c: ~(c[2] | c[3]) & (c[4] < config.polish_steps), step, jax.lax.stop_gradient(start(args))
         )
     else:
-        y, converged, _, _ = jax.lax.fori_loop(0, config.polish_steps, lambda _, c: step(c), start)
+        y, _, converged, _, _ = jax.lax.fori_loop(0, config.polish_steps, lambda _, c: step(c), start(args))
     return y, converged
+
+
+def _gram(J: tuple[list, list], e: tuple) -> tuple[Float[Array, "6 6"], Float[Array, 6]]:
+    """J^T J (its upper triangle summed, mirrored) and J^T e of the residuals e and their
+    Jacobian J (per coordinate, 6 columns of (n,) arrays each): reductions over the points,
+    which XLA runs as elementwise work across the batch, unlike a batched (2n x 6) product."""
+    dot = lambda a, b: sum(jnp.sum(a[c] * b[c]) for c in range(2))
+    cols = [[J[c][k] for c in range(2)] for k in range(6)]
+    G = _symmetric({(k, m): dot(cols[k], cols[m]) for k in range(6) for m in range(k, 6)})
+    return G, jnp.stack([dot(cols[k], e) for k in range(6)])
+
+
+class _LMState(NamedTuple):
+    first_step: Bool[Array, ""]
+    y_eval: Float[Array, 6]  # the point this step evaluates
+    step_size: Float[Array, ""]  # the trust region's; the damping is its inverse
+    e: tuple[Float[Array, " n"], Float[Array, " n"]]  # residuals at y, the last accepted point
+    loss: Float[Array, ""]  # 0.5 ||e||^2
+    G: Float[Array, "6 6"]  # J^T J at y
+    g: Float[Array, 6]  # J^T e at y
+    terminate: Bool[Array, ""]
+
+
+class _LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
+    """optx.LevenbergMarquardt(rtol, atol) with max_norm and the normal equations, step for
+    step (the same damping, ClassicalTrustRegion's acceptance and step-size rule, Cauchy
+    termination), for `robust_residuals`: it takes the closed-form Jacobian and builds
+    J^T J and J^T e once per accepted point (`_gram`), and predicts a step's reduction from
+    them, g.d + 0.5 d^T G d, instead of re-applying J. optimistix's keeps J as a linear
+    function, materialises [J; sqrt(lambda) I] for the solve and multiplies it out as a
+    batched (2n + 6) x 6 product each step, and carries two copies of the linearisation:
+    ~2x the time per step under vmap on CPU. `optx.least_squares` runs it, so the adjoints
+    (the implicit one differentiates the optimality condition of `robust_residuals`, not
+    the solver) are optimistix's own."""
+
+    rtol: float
+    atol: float
+    norm: Callable = optx.max_norm
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        e = tuple(jnp.zeros(s.shape, s.dtype) for s in f_struct)
+        zero = jnp.zeros((), y.dtype)
+        return _LMState(jnp.array(True), y, jnp.array(1.0), e, zero, jnp.zeros((6, 6), y.dtype),
+                        jnp.zeros(6, y.dtype), jnp.array(False))
+
+    def step(self, fn, y, args, options, state: _LMState, tags):
+        e_eval, J_eval = _residuals_and_jacobian(state.y_eval, args)
+        loss_eval = 0.5 * sum(jnp.sum(c * c) for c in e_eval)
+        y_diff = state.y_eval - y
+        predicted = state.g @ y_diff + 0.5 * y_diff @ (state.G @ y_diff)
+        change = loss_eval - state.loss
+        accept = (change <= 0.01 * predicted) | state.first_step
+        good = (change < 0.99 * predicted) & (predicted < 0) & ~state.first_step
+        step_size = jnp.where(accept, jnp.where(good, 3.5, 1.0), 0.25) * state.step_size
+        G_eval, g_eval = _gram(J_eval, e_eval)
+        f_diff = [u - v for u, v in zip(e_eval, state.e)]
+        y_small = jnp.max(jnp.abs(y_diff) / (self.atol + self.rtol * jnp.abs(state.y_eval))) < 1
+        f_small = self.norm([jnp.abs(d) / (self.atol + self.rtol * jnp.abs(u)) for d, u in zip(f_diff, e_eval)]) < 1
+        pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, old)
+        y, e, loss, G, g = pick((state.y_eval, e_eval, loss_eval, G_eval, g_eval),
+                                (y, state.e, state.loss, state.G, state.g))
+        # The damped step (G + lambda I) d = -g, lambda = 1 / step_size (optimistix's
+        # damped_newton_step).
+        big = step_size > jnp.finfo(step_size.dtype).eps
+        damping = jnp.where(big, 1 / jnp.where(big, step_size, 1), jnp.finfo(step_size.dtype).max).astype(y.dtype)
+        d = -cho_solve_entries(cholesky_entries(G + damping * jnp.eye(6, dtype=y.dtype)), g)
+        new = _LMState(jnp.array(False), y + d, step_size, e, loss, G, g, accept & y_small & f_small)
+        return y, new, None
+
+    def terminate(self, fn, y, args, options, state: _LMState, tags):
+        return state.terminate, optx.RESULTS.successful
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return y, aux, {}
 
 
 def solve_round(
@@ -304,10 +387,9 @@ def solve_round(
     ``polished``: LM starts from `polish`'s point instead (converged if either met LM's
     tolerance)."""
     rtol, atol = _tolerances(config, t0.dtype)
-    # Normal equations + Cholesky (unrolled, see NormalCholesky): several times faster under
-    # vmap on CPU than the default QR, and J^T J of a pose with the damping added is well
-    # conditioned.
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=NormalCholesky())
+    # Normal equations + Cholesky, unrolled (normal_cholesky): several times faster under
+    # vmap on CPU than QR, and J^T J of a pose with the damping added is well conditioned.
+    solver = _LevenbergMarquardt(rtol=rtol, atol=atol)
     # Unrolled: one checkpoint per (bounded) LM step, so the backward pass recomputes nothing.
     adjoint = (
         optx.ImplicitAdjoint()
