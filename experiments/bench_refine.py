@@ -4,7 +4,8 @@
 
 One run: synthetic correspondences like predicted landmarks (noise growing with range, a
 few percent gross outliers with low confidence), RANSAC PnP initial poses, then
-  * jaxpose SA-LMPE, compile timed apart, warm runs (median of --repeats);
+  * jaxpose SA-LMPE, compile timed apart, an untimed warm-up call, then warm runs (median of
+    --repeats);
   * with --devices N, the same over N local devices (jaxpose.pose.sharded; on a CPU, N host
     devices sharing its cores), and its largest pose difference from the one-device run;
   * the same schedule image by image with COLMAP's Ceres refiner
@@ -298,6 +299,7 @@ def run(args) -> dict:
         t0 = time.perf_counter()
         compiled = salmpe_jit.lower(*a, config=cfg).compile()
         compile_s = time.perf_counter() - t0
+        jax.block_until_ready(compiled(*a))  # untimed warm-up: the first call also allocates its buffers
         seconds, res = _timed(lambda: jax.block_until_ready(compiled(*a)), args.repeats)
         return compile_s, seconds, jax.tree.map(np.asarray, res)
 

@@ -1,10 +1,10 @@
 """LMPE pieces: the Huber rescaling is Ceres' HuberLoss, cheirality and masks in the residual,
-the closed-form Jacobian is autodiff's, the unrolled normal-equations solver is exact, and
-one LMPE solve recovers an exact pose."""
+the closed-form Jacobian is autodiff's, the own LM is optimistix's step for step, and one
+LMPE solve recovers an exact pose."""
 
 import jax
 import jax.numpy as jnp
-import lineax as lx
+import optimistix as optx
 import numpy as np
 import pytest
 
@@ -15,12 +15,12 @@ from jaxpose.pose.config import RefineConfig
 from jaxpose.pose.lmpe import (
     PENALTY_PX,
     Problem,
+    _LevenbergMarquardt,
     huber_rescale,
     lmpe,
     reprojection,
     robust_residuals,
 )
-from jaxpose.pose.normal_cholesky import NormalCholesky
 
 
 def ceres_huber_rho(s, a):
@@ -167,17 +167,23 @@ def test_closed_form_jacobian_is_autodiffs(dist):
     close(derivatives(robust_residuals), derivatives(_autodiff_residuals))
 
 
-def test_normal_cholesky_solves_and_differentiates_like_qr():
-    rng = np.random.default_rng(0)
-    A, b, c = (jnp.asarray(rng.normal(size=s)) for s in ((28, 6), (28,), (6,)))
-    np.testing.assert_allclose(lx.linear_solve(lx.MatrixLinearOperator(A), b, NormalCholesky()).value,
-                               np.linalg.lstsq(A, b, rcond=None)[0], atol=1e-13)
-    np.testing.assert_allclose(lx.linear_solve(lx.MatrixLinearOperator(A.T), c, NormalCholesky()).value,
-                               np.linalg.lstsq(A.T, c, rcond=None)[0], atol=1e-13)  # minimum norm
+def test_own_levenberg_marquardt_is_optimistix_step_for_step():
+    """lmpe's LM against optx.LevenbergMarquardt (QR) on the robust residuals of a noisy image
+    with a gross outlier, from a perturbed pose, at the default bound (3 steps): the same
+    iterate, step count and outcome."""
+    max_steps = RefineConfig().max_lm_steps
+    fold = make_fold(1, seed=3, outlier_rate=0.1, noise_px=2.0)
+    problem = _problem(fold["points2d"][0], np.ones(11))
+    R = quat_to_rotmat(jnp.asarray(fold["q_gt"][0])) @ rotvec_to_rotmat(jnp.asarray([0.03, -0.02, 0.01]))
+    y0 = jnp.concatenate([jnp.zeros(3), jnp.asarray(fold["t_gt"][0] * 1.05)])
+    args = (problem, R, jnp.asarray(1.0))
 
-    def f(A, b, solver):
-        return jnp.sum(jnp.sin(lx.linear_solve(lx.MatrixLinearOperator(A), b, solver).value))
+    def solve(solver):
+        sol = optx.least_squares(robust_residuals, solver, y0, args=args, max_steps=max_steps, throw=False)
+        return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
 
-    for d in (jax.grad, jax.jacfwd):  # the transposed solve and the JVP
-        for u, v in zip(d(f, argnums=(0, 1))(A, b, NormalCholesky()), d(f, argnums=(0, 1))(A, b, lx.QR())):
-            np.testing.assert_allclose(u, v, atol=1e-13)
+    ours = jax.jit(lambda: solve(_LevenbergMarquardt(rtol=1e-8, atol=1e-8)))()
+    ref = jax.jit(lambda: solve(optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8)))()
+    assert float(jnp.max(jnp.abs(ours[0] - y0))) > 1e-4  # it moved
+    np.testing.assert_allclose(np.asarray(ours[0]), np.asarray(ref[0]), rtol=1e-9, atol=1e-12)
+    assert int(ours[1]) == int(ref[1]) and bool(ours[2]) == bool(ref[2])

@@ -305,7 +305,7 @@ def _gram(J: tuple[list, list], e: tuple) -> tuple[Float[Array, "6 6"], Float[Ar
     """J^T J (its upper triangle summed, mirrored) and J^T e of the residuals e and their
     Jacobian J (per coordinate, 6 columns of (n,) arrays each): reductions over the points,
     which XLA runs as elementwise work across the batch, unlike a batched (2n x 6) product."""
-    dot = lambda a, b: sum(jnp.sum(a[c] * b[c]) for c in range(2))
+    dot = lambda a, b: jnp.sum(a[0] * b[0] + a[1] * b[1])
     cols = [[J[c][k] for c in range(2)] for k in range(6)]
     G = _symmetric({(k, m): dot(cols[k], cols[m]) for k in range(6) for m in range(k, 6)})
     return G, jnp.stack([dot(cols[k], e) for k in range(6)])
@@ -336,7 +336,7 @@ class _LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
 
     rtol: float
     atol: float
-    norm: Callable = optx.max_norm
+    norm: Callable = optx.max_norm  # the termination's (written out in `step`)
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         e = tuple(jnp.zeros(s.shape, s.dtype) for s in f_struct)
@@ -346,7 +346,7 @@ class _LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
 
     def step(self, fn, y, args, options, state: _LMState, tags):
         e_eval, J_eval = _residuals_and_jacobian(state.y_eval, args)
-        loss_eval = 0.5 * sum(jnp.sum(c * c) for c in e_eval)
+        loss_eval = 0.5 * jnp.sum(e_eval[0] ** 2 + e_eval[1] ** 2)
         y_diff = state.y_eval - y
         predicted = state.g @ y_diff + 0.5 * y_diff @ (state.G @ y_diff)
         change = loss_eval - state.loss
@@ -356,7 +356,8 @@ class _LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         G_eval, g_eval = _gram(J_eval, e_eval)
         f_diff = [u - v for u, v in zip(e_eval, state.e)]
         y_small = jnp.max(jnp.abs(y_diff) / (self.atol + self.rtol * jnp.abs(state.y_eval))) < 1
-        f_small = self.norm([jnp.abs(d) / (self.atol + self.rtol * jnp.abs(u)) for d, u in zip(f_diff, e_eval)]) < 1
+        f_scaled = [jnp.abs(d) / (self.atol + self.rtol * jnp.abs(u)) for d, u in zip(f_diff, e_eval)]
+        f_small = jnp.max(jnp.maximum(*f_scaled)) < 1
         pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, old)
         y, e, loss, G, g = pick((state.y_eval, e_eval, loss_eval, G_eval, g_eval),
                                 (y, state.e, state.loss, state.G, state.g))
