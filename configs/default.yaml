@@ -149,7 +149,7 @@ pose:
   huber_scale: delta
   confidence_weighting: false
   max_lm_steps: 3
-  polish_steps: 10
+  polish_steps: 4
   rtol: 1.0e-08
   atol: 1.0e-08
   dtype: float64

@@ -36,7 +36,10 @@ from jaxpose.train.state import TrainState
 from jaxpose.train.tasks import ground_truth, landmark_task
 
 B = 4
-POSE = RefineConfig(max_lm_steps=3)
+# The final round polished to convergence on every image here: the fine-tuning step's test
+# starts from an untrained net's landmarks, far from any pose, where the default bound (4)
+# leaves some final rounds unconverged, and those carry no gradient (pose_loss_and_grad).
+POSE = RefineConfig(max_lm_steps=3, polish_steps=10)
 TINY_NET = "{width: 8, stage1_planes: 8, stage1_blocks: 1, stage_modules: [1, 1], stage_blocks: [1, 1], head: quarter}"
 # The fine-tuning test's net: one HRNet stage (two branches), the least the net's update compiles.
 SMALL_NET = "{width: 8, stage1_planes: 8, stage1_blocks: 1, stage_modules: [1], stage_blocks: [1], head: quarter}"
@@ -132,7 +135,7 @@ def small_run(tmp_path_factory):
         f"model: {SMALL_NET}",
         "heatmaps: {input_size: 64, decoder: soft_argmax_window}",
         "train: {fold: 2, epochs: 0, batch_size: 4, lr_step_epochs: [], workers: 2}",
-        "pose: {max_lm_steps: 3}",
+        "pose: {max_lm_steps: 3, polish_steps: 10}",
     ]))
     cfg = load_config(cfg_path)
     assert cfg.pose == POSE
@@ -276,7 +279,7 @@ def test_cli_on_a_trained_tiny_run(tmp_path, capsys):
         "heatmaps: {input_size: 64, decoder: soft_argmax_window}",
         f"train: {train}",
         f"detector: {{input_size: 64, model: {TINY_NET}, train: {train}}}",
-        "pose: {max_lm_steps: 3}",
+        "pose: {max_lm_steps: 3, polish_steps: 10}",
     ]))
     cv_args = ["--config", str(tmp_path / "tiny.yaml"), "--fold", "2", "--out", str(tmp_path / "run"), "--no-progress"]
     assert cv_fold.main(cv_args) == 0

@@ -70,8 +70,10 @@ class RefineConfig:
     # The final round runs to LM's tolerance (the implicit adjoint differentiates its
     # optimality condition, which holds only at its optimum): Newton steps with the robust
     # loss's curvature (lmpe.polish), at most this many (0: none), before its LM. Sized from
-    # measurements (bench_refine --polish-sweep); see README.
-    polish_steps: int = 10
+    # measurements (bench_refine --polish-sweep, 2000 images): lm_converged 17% / 86% / 95% /
+    # 98.7% / 100% at 0 / 2 / 3 / 4 / 10 steps, the same mean S from 4 on. Under vmap the loop runs
+    # until the slowest image stops (9 steps for 2 of the 2000), so 4 costs about half of 10.
+    polish_steps: int = 4
     rtol: float = 1e-8
     atol: float = 1e-8
     dtype: Literal["float64", "float32"] = "float64"
