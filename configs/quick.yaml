@@ -68,6 +68,11 @@ heatmaps:
   # fold 1, mean S after SA-LMPE 0.711 with one, 0.667 with three, 0.656 with five (confidence
   # weights on). (docs/results.md: "2026-12-16 15:25 — resolution, detector, RANSAC")
   candidates: 3
+  # Heatmaps averaged over the crop turned by 0/90/180/270 degrees (4 forward passes per crop,
+  # prediction only). The nets of runs/final4_f1 (fold 1) and runs/final_f2 (fold 2): mean S
+  # after SA-LMPE 0.516 -> 0.424 and 0.460 -> 0.375, median E_R 2.22 -> 1.60 and 2.26 -> 1.65
+  # deg, landmark median 3.95 -> 2.89 and 3.61 -> 2.73 px. (docs/results.md: "2026-12-16 22:30")
+  test_rotations: 4
 train:
   seed: 0
   fold: 1

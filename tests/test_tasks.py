@@ -33,6 +33,7 @@ from jaxpose.train.tasks import (
     predict_all,
     predict_landmarks,
     to_input,
+    turned_mean,
 )
 
 TINY = ModelConfig(width=8, stage1_planes=8, stage1_blocks=1, stage_modules=(1,), stage_blocks=(1,), head="quarter")
@@ -120,6 +121,47 @@ def test_softmax_kl_net_predicts_from_its_softmax_maps_alone_and_in_an_ensemble(
     _, conf2, _ = predict_all(task, cfg, stack_variables([variables, other]), idx, 4, 1, ensemble=True)
     maps2 = softmax_maps(task.model.apply(other, to_input(jnp.asarray(images)), train=False), cfg.heatmaps.sigma)
     np.testing.assert_allclose(conf2, np.asarray(((maps + maps2) / 2).max(axis=(1, 2))), rtol=1e-6)
+
+
+def _position_dependent_maps(images):
+    """Maps that no turn leaves alone: each pixel's value times a ramp, k = 2 ramps."""
+    h, w = images.shape[1:]
+    ramps = jnp.stack([jnp.arange(h)[:, None] * jnp.ones(w), jnp.ones(h)[:, None] * jnp.arange(w) ** 2], -1)
+    return images[..., None].astype(jnp.float64) * (1.0 + ramps)
+
+
+@pytest.mark.parametrize("n", [1, 2, 4])
+def test_turned_mean_averages_the_turned_back_maps_and_is_equivariant_under_its_turns(n):
+    images = jnp.asarray(np.random.default_rng(0).integers(0, 256, (3, 6, 6)), jnp.uint8)
+    got = turned_mean(_position_dependent_maps, images, n)
+    turns = {1: [0], 2: [0, 2], 4: [0, 1, 2, 3]}[n]
+    expected = np.mean([np.rot90(_position_dependent_maps(np.rot90(images, k, (1, 2))), -k, (1, 2)) for k in turns], 0)
+    np.testing.assert_allclose(got, expected, rtol=1e-12)
+    # The mean over a group of turns commutes with each of them; the map itself does not.
+    k = turns[-1] if n > 1 else 1
+    turned = turned_mean(_position_dependent_maps, jnp.rot90(images, k, axes=(1, 2)), n)
+    same = np.allclose(turned, np.rot90(got, k, (1, 2)), rtol=1e-12)
+    assert same == (n > 1)
+
+
+def test_test_rotations_average_the_nets_maps_over_quarter_turns(tiny):
+    cfg, ds, truth = tiny
+    cfg = _with_heatmaps(cfg, loss="softmax_kl", test_rotations=4)
+    task = landmark_task(ds, TANGO_LANDMARKS, cfg, truth)
+    variables = init_variables(task.model, (1, 64, 64, 1), seed=0, scheme="he")
+    idx = np.arange(4)
+    _, conf, _ = predict_all(task, cfg, variables, idx, 4, 1)
+    images = jnp.asarray(np.stack([task.sample(int(i), None)["image"] for i in idx]))
+    net = lambda x: softmax_maps(task.model.apply(variables, to_input(x), train=False), cfg.heatmaps.sigma)  # noqa: E731
+    maps = np.mean([np.rot90(net(jnp.rot90(images, k, axes=(1, 2))), -k, (1, 2)) for k in range(4)], 0)
+    np.testing.assert_allclose(conf, maps.max(axis=(1, 2)), rtol=1e-5)  # float32 maps
+    _, plain, _ = predict_all(task, _with_heatmaps(cfg, test_rotations=1), variables, idx, 4, 1)
+    assert not np.allclose(plain, conf, rtol=1e-3)
+
+
+def test_test_rotations_must_be_a_group_of_quarter_turns():
+    with pytest.raises(JaxposeInputError, match="test_rotations must be 1, 2 or 4"):
+        HeatmapConfig(test_rotations=3)
 
 
 def test_recrop_predicts_again_around_the_box_of_the_previous_landmarks(tiny):

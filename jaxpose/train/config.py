@@ -72,6 +72,10 @@ class HeatmapConfig:
     # paper (one point per landmark).
     candidates: int = 1
     candidate_min_ratio: float = 0.1
+    # Test-time rotations: the heatmaps are the mean over the crop turned by 0, 90, 180, 270
+    # degrees (4) or 0 and 180 (2), each turned back; a quarter turn of a square crop is exact
+    # on the heatmap grid. 1 is the paper (one forward pass per crop).
+    test_rotations: Literal[1, 2, 4] = 1
 
     def __post_init__(self):
         for key in ("coord_weight", "recrop"):
@@ -79,6 +83,8 @@ class HeatmapConfig:
                 raise JaxposeInputError(f"heatmaps.{key} must be >= 0, got {getattr(self, key)!r}")
         if not self.candidates >= 1:
             raise JaxposeInputError(f"heatmaps.candidates must be >= 1, got {self.candidates!r}")
+        if self.test_rotations not in (1, 2, 4):
+            raise JaxposeInputError(f"heatmaps.test_rotations must be 1, 2 or 4, got {self.test_rotations!r}")
         if not 0 < self.candidate_min_ratio <= 1:
             raise JaxposeInputError(f"heatmaps.candidate_min_ratio must be in (0, 1], got {self.candidate_min_ratio!r}")
 
@@ -149,5 +155,6 @@ class DetectorConfig:
 # up2_path: the same maths, up to float rounding).
 RUNTIME_FIELDS = (
     "checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop", "candidates", "candidate_min_ratio",
+    "test_rotations",
     "conv_path", "up2_path",
 )

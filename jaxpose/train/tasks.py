@@ -215,10 +215,15 @@ def _predictor(
     else:
         to_maps = lambda out: detector_maps(out, det_loss, det_sigma)  # noqa: E731
 
-    def forward(variables, images):
+    def forward_once(variables, images):
         if ensemble:
             return ensemble_heatmaps(model, variables, to_input(images), to_maps)
         return to_maps(model.apply(variables, to_input(images), train=False))
+
+    def forward(variables, images):
+        if name != "landmarks" or hm.test_rotations == 1:
+            return forward_once(variables, images)
+        return turned_mean(functools.partial(forward_once, variables), images, hm.test_rotations)
 
     if name == "landmarks":
         decoder = config_decoder(hm)
@@ -240,6 +245,17 @@ def _predictor(
             return corners.reshape(-1, 4), conf
 
     return jax.jit(predict)
+
+
+def turned_mean(
+    maps_fn: Callable[[Array], Array], images: UInt8[Array, "b s s"], n: int
+) -> Float[Array, "b r r k"]:
+    """The mean of ``maps_fn`` over the square crops turned by the n-th parts of a full turn
+    (n in 1, 2, 4), each map turned back; one batch of n x b crops."""
+    turns = [4 * i // n for i in range(n)]
+    maps = maps_fn(jnp.concatenate([jnp.rot90(images, k, axes=(1, 2)) for k in turns]))
+    chunks = jnp.split(maps, n)
+    return sum(jnp.rot90(m, -k, axes=(1, 2)) for m, k in zip(chunks, turns)) / n
 
 
 def predict_all(
