@@ -114,6 +114,11 @@ detector:
   # earlier weights: "Detector probes")
   input_size: 256
   input_height: 160
+  # The maps averaged over the window and its three mirror images (prediction only). On the
+  # nets of runs/final4_f1 / runs/final_f2 (with heatmaps.test_rotations 4): mean IoU 0.678 ->
+  # 0.700 / 0.691 -> 0.711, under 0.5: 12.8% -> 10.9% / 12.9% -> 9.0%; mean S 0.424 -> 0.375 /
+  # 0.375 -> 0.376. (docs/results.md: "2026-12-16 22:30")
+  test_flips: 4
   loss: softmax_kl
   sigma: 2.0
   size_weight: 1.0

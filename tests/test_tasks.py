@@ -22,7 +22,7 @@ from jaxpose.heatmaps import (
     softmax_maps,
 )
 from jaxpose.landmarks import landmark_boxes
-from jaxpose.models import init_variables
+from jaxpose.models import detector_maps, init_variables
 from jaxpose.train.config import DetectorConfig, HeatmapConfig, ModelConfig, TrainConfig
 from jaxpose.train.ensemble import stack_variables
 from jaxpose.train.tasks import (
@@ -32,8 +32,10 @@ from jaxpose.train.tasks import (
     landmark_task,
     predict_all,
     predict_landmarks,
+    mirrors,
+    quarter_turns,
     to_input,
-    turned_mean,
+    view_mean,
 )
 
 TINY = ModelConfig(width=8, stage1_planes=8, stage1_blocks=1, stage_modules=(1,), stage_blocks=(1,), head="quarter")
@@ -130,18 +132,29 @@ def _position_dependent_maps(images):
     return images[..., None].astype(jnp.float64) * (1.0 + ramps)
 
 
+_TURNS = {1: [0], 2: [0, 2], 4: [0, 1, 2, 3]}
+_MIRRORS = {1: [()], 2: [(), (2,)], 4: [(), (2,), (1,), (1, 2)]}
+
+
+@pytest.mark.parametrize("kind", ["turns", "mirrors"])
 @pytest.mark.parametrize("n", [1, 2, 4])
-def test_turned_mean_averages_the_turned_back_maps_and_is_equivariant_under_its_turns(n):
-    images = jnp.asarray(np.random.default_rng(0).integers(0, 256, (3, 6, 6)), jnp.uint8)
-    got = turned_mean(_position_dependent_maps, images, n)
-    turns = {1: [0], 2: [0, 2], 4: [0, 1, 2, 3]}[n]
-    expected = np.mean([np.rot90(_position_dependent_maps(np.rot90(images, k, (1, 2))), -k, (1, 2)) for k in turns], 0)
+def test_view_mean_averages_the_maps_brought_back_and_is_equivariant_under_its_views(kind, n):
+    shape = (3, 6, 6) if kind == "turns" else (3, 4, 6)
+    images = jnp.asarray(np.random.default_rng(0).integers(0, 256, shape), jnp.uint8)
+    views = quarter_turns(n) if kind == "turns" else mirrors(n)
+    got = view_mean(_position_dependent_maps, images, views)
+    if kind == "turns":
+        ops = [(lambda x, k=k: np.rot90(x, k, (1, 2)), lambda m, k=k: np.rot90(m, -k, (1, 2))) for k in _TURNS[n]]
+    else:
+        ops = [(lambda x, a=a: np.flip(x, a),) * 2 for a in _MIRRORS[n]]
+    expected = np.mean([back(_position_dependent_maps(to(np.asarray(images)))) for to, back in ops], 0)
     np.testing.assert_allclose(got, expected, rtol=1e-12)
-    # The mean over a group of turns commutes with each of them; the map itself does not.
-    k = turns[-1] if n > 1 else 1
-    turned = turned_mean(_position_dependent_maps, jnp.rot90(images, k, axes=(1, 2)), n)
-    same = np.allclose(turned, np.rot90(got, k, (1, 2)), rtol=1e-12)
-    assert same == (n > 1)
+    # The mean over a group of views commutes with each of them; the maps alone do not.
+    to, back = ops[-1] if n > 1 else ops[0]
+    if n == 1:
+        to, back = ((lambda x: np.rot90(x, 2, (1, 2)),) * 2)
+    moved = view_mean(_position_dependent_maps, jnp.asarray(to(np.asarray(images))), views)
+    assert np.allclose(moved, to(np.asarray(got)), rtol=1e-12) == (n > 1)
 
 
 def test_test_rotations_average_the_nets_maps_over_quarter_turns(tiny):
@@ -159,9 +172,11 @@ def test_test_rotations_average_the_nets_maps_over_quarter_turns(tiny):
     assert not np.allclose(plain, conf, rtol=1e-3)
 
 
-def test_test_rotations_must_be_a_group_of_quarter_turns():
+def test_test_views_must_form_a_group():
     with pytest.raises(JaxposeInputError, match="test_rotations must be 1, 2 or 4"):
         HeatmapConfig(test_rotations=3)
+    with pytest.raises(JaxposeInputError, match="test_flips must be 1, 2 or 4"):
+        DetectorConfig(test_flips=3)
 
 
 def test_recrop_predicts_again_around_the_box_of_the_previous_landmarks(tiny):
@@ -200,3 +215,12 @@ def test_rectangular_detector_window_letterboxes_the_image_at_its_aspect(tiny):
     variables = init_variables(task.model, (1, 64, 96, 1), seed=0, scheme="he")
     boxes, conf, valid = predict_all(task, cfg, variables, np.arange(4), 4, 1)
     assert boxes.shape == (4, 4) and valid.all() and np.all(np.isfinite(boxes)) and np.all(np.isfinite(conf))
+    # With test_flips the centre map is the mean over the window's mirror images.
+    flipped = dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, test_flips=4))
+    _, conf4, _ = predict_all(task, flipped, variables, np.arange(4), 4, 1)
+    images = np.stack([task.sample(i, None)["image"] for i in range(4)])
+    centre = lambda x: detector_maps(task.model.apply(variables, to_input(jnp.asarray(x)), train=False), "softmax_kl", cfg.detector.sigma)[..., 0]  # noqa: E731
+    mean = np.mean([np.flip(centre(np.flip(images, a)), a) for a in [(), (2,), (1,), (1, 2)]], 0)
+    # An untrained net's maps are nearly flat: the views differ by ~1e-4, far above float32's.
+    np.testing.assert_allclose(conf4, mean.max(axis=(1, 2)), rtol=2e-6)
+    assert np.max(np.abs(conf4 / conf - 1)) > 1e-4

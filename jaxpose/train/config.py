@@ -138,8 +138,13 @@ class DetectorConfig:
     # the size loss drown it and the centre is not learned.
     size_weight: float = 0.02
     radius: int = 6  # centre soft-argmax window, heatmap pixels (3 sigma)
+    # Test-time mirror images: the maps are the mean over the image and its left-right (2),
+    # or left-right, up-down and doubly (4) mirrored copies, each mirrored back. 1: one pass.
+    test_flips: Literal[1, 2, 4] = 1
 
     def __post_init__(self):
+        if self.test_flips not in (1, 2, 4):
+            raise JaxposeInputError(f"detector.test_flips must be 1, 2 or 4, got {self.test_flips!r}")
         for key in ("input_size", "input_height"):
             value = getattr(self, key)
             if value is not None and not (value >= 32 and value % 32 == 0):
@@ -155,6 +160,6 @@ class DetectorConfig:
 # up2_path: the same maths, up to float rounding).
 RUNTIME_FIELDS = (
     "checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop", "candidates", "candidate_min_ratio",
-    "test_rotations",
+    "test_rotations", "test_flips",
     "conv_path", "up2_path",
 )

@@ -198,14 +198,15 @@ def predictor(task: Task, cfg: Config, ensemble: bool = False, candidates: bool 
     ((b, k, c, 2) and (b, k, c) confidences; see ``peak_candidates``)."""
     det = cfg.detector
     return _predictor(
-        task.name, task.model, task.input_size, cfg.heatmaps, det.radius, det.loss, det.sigma, ensemble, candidates
+        task.name, task.model, task.input_size, cfg.heatmaps, det.radius, det.loss, det.sigma, det.test_flips,
+        ensemble, candidates,
     )
 
 
 @functools.lru_cache(maxsize=8)
 def _predictor(
     name: str, model: nn.Module, input_size: int, hm: HeatmapConfig, radius: int, det_loss: str, det_sigma: float,
-    ensemble: bool, candidates: bool,
+    det_flips: int, ensemble: bool, candidates: bool,
 ):
     """Cached on what the prediction depends on: crops from other boxes reuse the compilation."""
 
@@ -220,10 +221,13 @@ def _predictor(
             return ensemble_heatmaps(model, variables, to_input(images), to_maps)
         return to_maps(model.apply(variables, to_input(images), train=False))
 
+    # Test-time views: their maps are averaged before decoding.
+    views = quarter_turns(hm.test_rotations) if name == "landmarks" else mirrors(det_flips)
+
     def forward(variables, images):
-        if name != "landmarks" or hm.test_rotations == 1:
+        if len(views) == 1:
             return forward_once(variables, images)
-        return turned_mean(functools.partial(forward_once, variables), images, hm.test_rotations)
+        return view_mean(functools.partial(forward_once, variables), images, views)
 
     if name == "landmarks":
         decoder = config_decoder(hm)
@@ -247,15 +251,28 @@ def _predictor(
     return jax.jit(predict)
 
 
-def turned_mean(
-    maps_fn: Callable[[Array], Array], images: UInt8[Array, "b s s"], n: int
-) -> Float[Array, "b r r k"]:
-    """The mean of ``maps_fn`` over the square crops turned by the n-th parts of a full turn
-    (n in 1, 2, 4), each map turned back; one batch of n x b crops."""
-    turns = [4 * i // n for i in range(n)]
-    maps = maps_fn(jnp.concatenate([jnp.rot90(images, k, axes=(1, 2)) for k in turns]))
-    chunks = jnp.split(maps, n)
-    return sum(jnp.rot90(m, -k, axes=(1, 2)) for m, k in zip(chunks, turns)) / n
+View = tuple[Callable[[Array], Array], Callable[[Array], Array]]
+
+
+def quarter_turns(n: int) -> list[View]:
+    """(turn the images, turn their maps back) for the n-th parts of a full turn (n in 1, 2,
+    4): exact on a square crop's heatmap grid."""
+    return [(functools.partial(jnp.rot90, k=k, axes=(1, 2)), functools.partial(jnp.rot90, k=-k, axes=(1, 2)))
+            for k in (4 * i // n for i in range(n))]
+
+
+def mirrors(n: int) -> list[View]:
+    """The image and its mirror images (n in 1, 2, 4: none; left-right; left-right, up-down and
+    both), each its own inverse: exact on a rectangular window's grid."""
+    flips = [(), (2,), (1,), (1, 2)][:n]
+    return [(lambda x, a=a: jnp.flip(x, a) if a else x,) * 2 for a in flips]
+
+
+def view_mean(maps_fn: Callable[[Array], Array], images: UInt8[Array, "b h w"], views: list[View]) -> Float[Array, "b ho wo k"]:
+    """The mean over ``views`` of ``maps_fn`` of the transformed images, each map transformed
+    back; one batch of len(views) x b images."""
+    maps = maps_fn(jnp.concatenate([to(images) for to, _ in views]))
+    return sum(back(m) for (_, back), m in zip(views, jnp.split(maps, len(views)))) / len(views)
 
 
 def predict_all(
