@@ -71,7 +71,7 @@ heatmaps:
   # Heatmaps averaged over the crop turned by 0/90/180/270 degrees (4 forward passes per crop,
   # prediction only). The nets of runs/final4_f1 (fold 1) and runs/final_f2 (fold 2): mean S
   # after SA-LMPE 0.516 -> 0.424 and 0.460 -> 0.375, median E_R 2.22 -> 1.60 and 2.26 -> 1.65
-  # deg, landmark median 3.95 -> 2.89 and 3.61 -> 2.73 px. (docs/results.md: "2026-12-16 22:30")
+  # deg, landmark median 3.95 -> 2.89 and 3.61 -> 2.73 px. (docs/results.md: "2026-12-16 22:15")
   test_rotations: 4
 train:
   seed: 0
@@ -117,7 +117,7 @@ detector:
   # The maps averaged over the window and its three mirror images (prediction only). On the
   # nets of runs/final4_f1 / runs/final_f2 (with heatmaps.test_rotations 4): mean IoU 0.678 ->
   # 0.700 / 0.691 -> 0.711, under 0.5: 12.8% -> 10.9% / 12.9% -> 9.0%; mean S 0.424 -> 0.375 /
-  # 0.375 -> 0.376. (docs/results.md: "2026-12-16 22:30")
+  # 0.375 -> 0.376. (docs/results.md: "2026-12-16 22:15")
   test_flips: 4
   loss: softmax_kl
   sigma: 2.0
