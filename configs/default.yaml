@@ -48,6 +48,7 @@ heatmaps:
   recrop: 0
   candidates: 1
   candidate_min_ratio: 0.1
+  test_rotations: 1
 detector:
   model:
     width: 18
@@ -101,6 +102,7 @@ detector:
   sigma: 2.0
   size_weight: 0.02
   radius: 6
+  test_flips: 1
 train:
   seed: 0
   fold: 1
