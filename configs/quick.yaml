@@ -77,13 +77,15 @@ train:
   seed: 0
   fold: 1
   # The net underfits 4000 images: 5 epochs (20,000 samples) gave 5.02 px median on fold 1's
-  # detector boxes, 10 epochs 3.34 px (mean S 0.59 -> 0.44). 7 epochs took 1011 s of fold 1's
-  # 32-minute run (over the 20-minute target; the detector took 835 s).
-  # (docs/results.md: "2026-12-16 17:50 — more data, longer training, SA-LMPE's start")
-  epochs: 7
+  # detector boxes, 10 epochs 3.34 px (mean S 0.59 -> 0.44). With the test-time views, on fold
+  # 1's detector (runs/e10_f1): 7 epochs 2.84 px, mean S 0.375; 10 epochs 2.43 px, mean S 0.323,
+  # for ~40% more training time (the run's 20-minute target is missed either way).
+  # (docs/results.md: "2026-12-16 17:50 — more data, longer training, SA-LMPE's start";
+  # "2026-12-16 23:10 — ten epochs")
+  epochs: 10
   batch_size: 8  # twice the updates per epoch
   lr: 0.002
-  lr_step_epochs: [5.45, 6.45]
+  lr_step_epochs: [7.8, 9.2]  # at 78% and 92% of the run, as before
   checkpoint_every: 400
   workers: 2
   prefetch: 4
