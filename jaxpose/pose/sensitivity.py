@@ -1,17 +1,17 @@
 """Derivatives of the refined pose with respect to the 2D landmarks, and what they tell.
 
-``salmpe_vjp`` pulls cotangents of SA-LMPE's (q, t) back to the 2D landmarks through the
-config's adjoint. It is one jit-compiled function (the expensive compilation of the
-refinement's derivative) shared by the pose loss's gradient (``jaxpose.train.pose_loss``)
-and the landmark influences here; callers that keep the batch size fixed (``chunks``) reuse
-one compilation.
+``salmpe_jacobian`` refines a batch and pulls the seven pose coordinates' unit cotangents
+back to the 2D landmarks through the config's adjoint, from one forward pass. It is one
+jit-compiled function (the expensive compilation of the refinement's derivative) shared by
+the pose loss's gradient (``jaxpose.train.pose_loss``) and the landmark influences here;
+callers that keep the batch size fixed (``chunks``) reuse one compilation.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Iterator
+from typing import Iterator, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -20,24 +20,32 @@ from jaxtyping import Array, Float
 
 from jaxpose.pose.config import RefineConfig
 from jaxpose.pose.correspondences import Correspondences
-from jaxpose.pose.salmpe import Schedule, salmpe_jit
+from jaxpose.pose.salmpe import SALMPEResult, Schedule, salmpe_jit
+
+
+class PoseJacobian(NamedTuple):
+    result: SALMPEResult
+    q: Float[Array, "batch 4 n 2"]  # dq_b / dz_b, image b's own landmarks
+    t: Float[Array, "batch 3 n 2"]
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
-def salmpe_vjp(
-    corr: Correspondences, schedule: Schedule, ct_q: Float[Array, "batch 4"], ct_t: Float[Array, "batch 3"], *,
-    config: RefineConfig,
-) -> Float[Array, "batch n 2"]:
-    """sum_b <ct_q_b, dq_b/dz> + <ct_t_b, dt_b/dz> with respect to ``corr.points2d``. Each
-    image's pose depends only on its own landmarks, so row b is image b's own pull-back."""
+def salmpe_jacobian(corr: Correspondences, schedule: Schedule, *, config: RefineConfig) -> PoseJacobian:
+    """SA-LMPE's result and the Jacobian of each image's (q, t) with respect to its own
+    ``corr.points2d``: one forward pass, then one pull-back per pose coordinate (each image's
+    pose depends only on its own landmarks, so a cotangent tiled over the batch gives every
+    image's row at once)."""
 
     def pose(z):
         res = salmpe_jit(dataclasses.replace(corr, points2d=z), schedule, config=config)
-        return res.q, res.t
+        return (res.q, res.t), res
 
-    _, pull = jax.vjp(pose, corr.points2d)
-    dtype = jnp.dtype(config.dtype)  # the refined pose's
-    return pull((ct_q.astype(dtype), ct_t.astype(dtype)))[0]
+    _, pull, res = jax.vjp(pose, corr.points2d, has_aux=True)
+    b, dtype = corr.batch, res.q.dtype
+    basis = jnp.eye(7, dtype=dtype)
+    rows = jax.vmap(lambda e: pull((jnp.tile(e[:4], (b, 1)), jnp.tile(e[4:], (b, 1))))[0])(basis)
+    rows = jnp.moveaxis(rows, 0, 1)  # (batch, 7, n, 2)
+    return PoseJacobian(res, rows[:, :4], rows[:, 4:])
 
 
 def chunks(n: int, size: int) -> Iterator[tuple[np.ndarray, int]]:
@@ -62,13 +70,8 @@ def landmark_influence(corr: Correspondences, *, config: RefineConfig, chunk: in
     fields = ("q", "t", "inliers", "valid", "lm_converged")
     out = {k: [] for k in ("rotation", "translation") + fields}
     for idx, real in chunks(corr.batch, chunk):
-        part = corr.take(idx)
-        res = jax.tree.map(np.asarray, salmpe_jit(part, schedule, config=config))
-        # Rows of the Jacobians: one pull-back per pose coordinate, batched over the images.
-        eye_q, eye_t = np.eye(4), np.eye(3)
-        zero_q, zero_t = np.zeros((chunk, 4)), np.zeros((chunk, 3))
-        Jq = np.stack([np.asarray(salmpe_vjp(part, schedule, np.tile(eye_q[k], (chunk, 1)), zero_t, config=config)) for k in range(4)], 1)
-        Jt = np.stack([np.asarray(salmpe_vjp(part, schedule, zero_q, np.tile(eye_t[k], (chunk, 1)), config=config)) for k in range(3)], 1)
+        jac = jax.tree.map(np.asarray, salmpe_jacobian(corr.take(idx), schedule, config=config))
+        res, Jq, Jt = jac.result, jac.q, jac.t
         tangent = np.eye(4) - res.q[:, :, None] * res.q[:, None, :]  # d angle = 2 |P dq| for unit q
         d_angle = 2 * np.einsum("bij,bjnc->binc", tangent, Jq)
         norm_t = np.linalg.norm(res.t, axis=1)[:, None]

@@ -9,7 +9,7 @@ differentiated), as it is a discrete choice. One step runs in three parts:
 1. ``forward``: the net in training mode (the update's batch statistics and colour jitter)
    decoded to full-image pixels;
 2. on the host: RANSAC PnP of those landmarks (OpenCV), then ``pose_loss_and_grad``:
-   SA-LMPE and d loss / d landmarks, by `salmpe_vjp`;
+   SA-LMPE and d loss / d landmarks, by `salmpe_jacobian`;
 3. ``update``: the net's pull-back of that cotangent plus the heatmap loss's gradient, Adam.
 
 Splitting it keeps RANSAC on the host, and the refinement's derivative one compilation that
@@ -33,8 +33,8 @@ from jaxpose.data.crops import colour_jitter
 from jaxpose.geometry import Camera
 from jaxpose.heatmaps import decode_to_image, make_decoder, output_maps
 from jaxpose.metrics.pose import kpec_score
-from jaxpose.pose import Correspondences, RefineConfig, Schedule, ransac_pnp, salmpe_jit
-from jaxpose.pose.sensitivity import salmpe_vjp
+from jaxpose.pose import Correspondences, RefineConfig, Schedule, ransac_pnp
+from jaxpose.pose.sensitivity import salmpe_jacobian
 from jaxpose.train.config import AugmentConfig, HeatmapConfig
 from jaxpose.train.loader import Loader, SampleFn
 from jaxpose.train.loop import TrainingDiverged
@@ -73,13 +73,13 @@ def pose_loss_and_grad(
     corr = corr.astype(dtype)
     q_gt, t_gt, weight = (np.asarray(a, dtype) for a in (q_gt, t_gt, weight))
     schedule = Schedule.from_config(config)
-    res = salmpe_jit(corr, schedule, config=config)
-    loss, (ct_q, ct_t) = _score_and_cotangent(res.q, res.t, q_gt, t_gt, weight)
+    jac = salmpe_jacobian(corr, schedule, config=config)
+    loss, (ct_q, ct_t) = _score_and_cotangent(jac.result.q, jac.result.t, q_gt, t_gt, weight)
     # The implicit adjoint is exact only where the final round converged: the other images
     # count in the loss but add nothing to its gradient.
-    converged = np.asarray(res.lm_converged)[:, None]
+    converged = np.asarray(jac.result.lm_converged)[:, None]
     ct_q, ct_t = np.where(converged, ct_q, 0.0), np.where(converged, ct_t, 0.0)
-    grad = np.asarray(salmpe_vjp(corr, schedule, ct_q, ct_t, config=config))
+    grad = np.einsum("bk,bknc->bnc", ct_q, np.asarray(jac.q)) + np.einsum("bk,bknc->bnc", ct_t, np.asarray(jac.t))
     return float(loss), grad
 
 
