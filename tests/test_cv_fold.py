@@ -1,6 +1,7 @@
 """experiments.cv_fold end to end on a tiny config: every stage, the report, resume after a kill."""
 
 import json
+import time
 
 import cv2
 import numpy as np
@@ -155,6 +156,7 @@ def test_background_training_stops_at_its_next_step_and_passes_errors_on():
         pass
     background.stop()  # returns: the thread ended at its next step
     n = len(steps)
+    time.sleep(0.05)  # a thread still running would append in this time
     assert n >= 1 and len(steps) == n
 
     def failing(on_step):

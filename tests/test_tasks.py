@@ -149,10 +149,9 @@ def test_view_mean_averages_the_maps_brought_back_and_is_equivariant_under_its_v
         ops = [(lambda x, a=a: np.flip(x, a),) * 2 for a in _MIRRORS[n]]
     expected = np.mean([back(_position_dependent_maps(to(np.asarray(images)))) for to, back in ops], 0)
     np.testing.assert_allclose(got, expected, rtol=1e-12)
-    # The mean over a group of views commutes with each of them; the maps alone do not.
-    to, back = ops[-1] if n > 1 else ops[0]
-    if n == 1:
-        to, back = ((lambda x: np.rot90(x, 2, (1, 2)),) * 2)
+    # The mean over a group of views commutes with each of them; the maps alone (n = 1) do not
+    # commute with a half turn.
+    to = ops[-1][0] if n > 1 else (lambda x: np.rot90(x, 2, (1, 2)))
     moved = view_mean(_position_dependent_maps, jnp.asarray(to(np.asarray(images))), views)
     assert np.allclose(moved, to(np.asarray(got)), rtol=1e-12) == (n > 1)
 
