@@ -78,7 +78,7 @@ class RefineConfig:
     atol: float = 1e-8
     dtype: Literal["float64", "float32"] = "float64"
     # "implicit": optimistix ImplicitAdjoint (differentiate the optimality condition of
-    # the final round); "unrolled": RecursiveCheckpointAdjoint through every LM step.
+    # the final round); "unrolled": reverse-mode autodiff through every LM step.
     adjoint: Literal["implicit", "unrolled"] = "implicit"
     # Validity of a pose (SALMPEResult.valid; the same criteria, jaxpose.pose.validity, serve
     # RANSAC's poses on the NumPy side). A pose is usable iff it is finite and, over the

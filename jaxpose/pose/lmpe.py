@@ -330,9 +330,9 @@ class _LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     them, g.d + 0.5 d^T G d, instead of re-applying J. optimistix's keeps J as a linear
     function, materialises [J; sqrt(lambda) I] for the solve and multiplies it out as a
     batched (2n + 6) x 6 product each step, and carries two copies of the linearisation:
-    ~2x the time per step under vmap on CPU. `optx.least_squares` runs it, so the adjoints
-    (the implicit one differentiates the optimality condition of `robust_residuals`, not
-    the solver) are optimistix's own."""
+    ~2x the time per step under vmap on CPU. `optx.least_squares` runs it for the implicit
+    adjoint (optimistix's own: it differentiates the optimality condition of
+    `robust_residuals`, not the solver); `_unrolled_lm` runs the same steps for the other."""
 
     rtol: float
     atol: float
@@ -391,32 +391,44 @@ def solve_round(
     # Normal equations + Cholesky, unrolled (normal_cholesky): several times faster under
     # vmap on CPU than QR, and J^T J of a pose with the damping added is well conditioned.
     solver = _LevenbergMarquardt(rtol=rtol, atol=atol)
-    # Unrolled: one checkpoint per (bounded) LM step, so the backward pass recomputes nothing.
-    adjoint = (
-        optx.ImplicitAdjoint()
-        if config.adjoint == "implicit"
-        else optx.RecursiveCheckpointAdjoint(checkpoints=config.max_lm_steps)
-    )
     y0 = jnp.concatenate([jnp.zeros(3, t0.dtype), t0])
     args = (problem, R0, a)
     polished_ok = jnp.asarray(False)
     if polished:
         y0, polished_ok = polish(y0, args, config)
-    sol = optx.least_squares(
-        robust_residuals,
-        solver,
-        y0,
-        args=args,
-        max_steps=config.max_lm_steps,
-        adjoint=adjoint,
-        throw=False,
-    )
-    R, t = _pose(sol.value, R0)
+    if config.adjoint == "implicit":
+        sol = optx.least_squares(
+            robust_residuals, solver, y0, args=args, max_steps=config.max_lm_steps,
+            adjoint=optx.ImplicitAdjoint(), throw=False,
+        )
+        y, met, num_steps = sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+    else:
+        y, met, num_steps = _unrolled_lm(solver, y0, args, config.max_lm_steps)
+    R, t = _pose(y, R0)
     # LM only tests convergence on an accepted step, and from an already converged start
     # (a later round with the same delta and mask) float noise in the loss rejects every
     # step: a solve that stayed within tolerance of its start has converged as well.
-    settled = jnp.all(jnp.abs(sol.value - y0) <= atol + rtol * jnp.abs(y0))
-    return R, t, (sol.result == optx.RESULTS.successful) | settled | polished_ok, sol.stats["num_steps"]
+    settled = jnp.all(jnp.abs(y - y0) <= atol + rtol * jnp.abs(y0))
+    return R, t, met | settled | polished_ok, num_steps
+
+
+def _unrolled_lm(solver: _LevenbergMarquardt, y0: Float[Array, 6], args, max_steps: int):
+    """optimistix's loop for the unrolled adjoint, written as a scan of ``max_steps`` steps
+    (those after termination no-ops), which reverse-mode autodiff goes through directly:
+    the same iterates, and its checkpointed while loop cost ~15 s of tracing per program.
+    Returns (y, terminated, steps taken)."""
+    f_struct = jax.eval_shape(robust_residuals, y0, args)
+    state = solver.init(robust_residuals, y0, args, {}, f_struct, None, frozenset())
+
+    def step(carry, _):
+        y, state, n = carry
+        y_new, state_new, _ = solver.step(robust_residuals, y, args, {}, state, frozenset())
+        done = state.terminate
+        keep = lambda new, old: jnp.where(done, old, new)
+        return (keep(y_new, y), jax.tree.map(keep, state_new, state), n + jnp.where(done, 0, 1)), None
+
+    (y, state, n), _ = jax.lax.scan(step, (y0, state, jnp.asarray(0)), length=max_steps)
+    return y, state.terminate, n
 
 
 def huber_scale(delta: Float[Array, ""], config: RefineConfig) -> Float[Array, ""]:
