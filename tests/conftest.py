@@ -10,7 +10,13 @@ import os
 import shutil
 import tempfile
 
-import jax
+# XLA's CPU backend without LLVM's optimisation passes: the suite's time is mostly compiling
+# programs that then run a few times on tiny shapes (5 min 20 s against 6 min 30 s, the same
+# tests passing). Set before JAX starts its backend; subprocesses inherit it, and the tests
+# that set XLA_FLAGS for them add to it.
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+
+import jax  # noqa: E402
 
 from jaxpose import compilation
 

@@ -71,7 +71,7 @@ def _start(rank: int, n: int, port: int, data: Path, out: Path, epochs: int, dev
     env = {
         **os.environ,
         "JAX_PLATFORMS": "cpu",
-        "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}",
+        "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}",
         "PYTHONPATH": str(ROOT),
     }
     out.mkdir(parents=True, exist_ok=True)

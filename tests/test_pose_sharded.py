@@ -35,7 +35,7 @@ def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sharded")
     fold = make_fold(6, seed=3)
     np.savez(tmp / "corr.npz", **{k: fold[k] for k in ("points2d", "points3d", "K", "confidence")})
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
+    env = {**os.environ, "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
     proc = subprocess.run(
         [sys.executable, "-c", SCRIPT, str(tmp / "corr.npz"), str(tmp)],
         capture_output=True, text=True, env=env, timeout=600,
