@@ -5,6 +5,7 @@ data:
   scale: 1.0
   n_folds: 6
   skip_bad: false
+  cache_mb: 4096.0  # decoded images kept in memory (MiB per process; 0: none)
 synthetic:
   n: 1200
   seed: 0

@@ -115,7 +115,8 @@ def open_run(run_dir: Path) -> Run:
             raise JaxposeInputError(f"{run_dir / 'stages.json'}: the {stage} stage has not finished; run cv_fold first")
     cfg = predict_test.fold_config(run_dir)
     root = Path(cfg.data.root)
-    ds = open_split(root, train_split(root), scale=cfg.data.scale, skip_bad=cfg.data.skip_bad)
+    ds = open_split(root, train_split(root), scale=cfg.data.scale, skip_bad=cfg.data.skip_bad,
+                    cache_mb=cfg.data.cache_mb)
     train_idx, held = fold_indices(len(ds), cfg.train.fold, cfg.data.n_folds)
     with np.load(run_dir / "boxes.npz") as f:
         held_boxes, box_valid = f["boxes"], f["valid"]

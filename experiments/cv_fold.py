@@ -376,7 +376,8 @@ def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True, toget
         _check_run_config(cfg, run_dir)
     runner = StageRunner(run_dir, STAGES, echo=print if writer else _log.info, writer=writer, sync=distributed.barrier)
     runner.run("data", lambda: stage_data(cfg, progress))
-    ds = open_split(cfg.data.root, train_split(cfg.data.root), scale=cfg.data.scale, skip_bad=cfg.data.skip_bad)
+    ds = open_split(cfg.data.root, train_split(cfg.data.root), scale=cfg.data.scale, skip_bad=cfg.data.skip_bad,
+                    cache_mb=cfg.data.cache_mb)
     train_idx, held = fold_indices(len(ds), fold, cfg.data.n_folds)
     runner.run("landmarks", lambda: stage_landmarks(cfg, run_dir))
     points = np.asarray(read_landmarks(run_dir / "landmarks.json").points)

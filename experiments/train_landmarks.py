@@ -54,7 +54,8 @@ def setup(args: argparse.Namespace):
         raise JaxposeInputError(
             f"{root}: no dataset; generate one with python -m experiments.make_synthetic --out {root}"
         )
-    ds = open_split(root, train_split(root), scale=cfg.data.scale, skip_bad=cfg.data.skip_bad)
+    ds = open_split(root, train_split(root), scale=cfg.data.scale, skip_bad=cfg.data.skip_bad,
+                    cache_mb=cfg.data.cache_mb)
     points = TANGO_LANDMARKS if args.landmarks is None else read_landmarks(args.landmarks).points
     points = np.asarray(points, np.float64)
     truth = ground_truth(ds, points, cfg.landmarks.margin)

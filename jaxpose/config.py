@@ -32,6 +32,10 @@ class DataConfig:
     scale: float = 1.0  # images are resized by this on reading; K is scaled to match
     n_folds: int = 6
     skip_bad: bool = False  # log and skip unreadable images and bad label entries
+    # Decoded images kept in memory, up to this many MiB per process (0: none): the two
+    # nets' trainings read every image once per epoch each. The synthetic 960x600 set's 6000
+    # images take 3.3 GiB; real SPEED's (1920x1200) 2.2 MiB each.
+    cache_mb: float = 4096.0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -57,6 +57,28 @@ def test_speed_split_reads_labels_and_images(tmp_path):
     assert held.has_labels and held.filenames == test.filenames
 
 
+@pytest.mark.parametrize("cache_images", [0, 2, 3])
+def test_image_cache_keeps_decoded_images_up_to_its_budget(tmp_path, cache_images):
+    """Cached images are the decoded ones, read-only, and read from memory afterwards (their
+    files may go); the budget bounds how many are kept."""
+    root = make_speed(tmp_path / "speed")
+    plain = open_split(root, "train")
+    size_mb = plain.load_image(0).nbytes / 2**20
+    ds = open_split(root, "train", cache_mb=cache_images * size_mb)
+    first = [ds.load_image(i) for i in range(3)]
+    for i in range(3):
+        np.testing.assert_array_equal(first[i], plain.load_image(i))
+        ds.image_path(i).unlink()
+    for i in range(3):
+        if i < cache_images:
+            assert ds.load_image(i) is first[i] and not first[i].flags.writeable
+        else:
+            with pytest.raises(JaxposeInputError, match="file not found"):
+                ds.load_image(i)
+    with pytest.raises(JaxposeInputError, match="cache_mb"):
+        open_split(root, "train", cache_mb=-1)
+
+
 def test_scale_resizes_image_and_camera(tmp_path):
     root = make_speed(tmp_path / "speed")
     ds = open_split(root, "train", scale=0.5)

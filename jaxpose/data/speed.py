@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import threading
 from pathlib import Path
 
 import cv2
@@ -134,9 +135,18 @@ class PoseDataset:
         *,
         scale: float = 1.0,
         name: str = "",
+        cache_mb: float = 0.0,
     ):
         if not scale > 0:
             raise JaxposeInputError(f"image scale must be positive, got {scale}")
+        if not cache_mb >= 0:
+            raise JaxposeInputError(f"data.cache_mb must be >= 0, got {cache_mb}")
+        # Decoded images, kept until the budget is spent (a training draws each image once per
+        # epoch in random order, so evicting would not raise the hit rate); shared by the
+        # loader's threads.
+        self._cache: dict[int, np.ndarray] = {}
+        self._cache_left = int(cache_mb * 2**20)
+        self._cache_lock = threading.Lock()
         self.labels = labels
         self.image_dir = Path(image_dir)
         self.native_camera = camera
@@ -173,7 +183,19 @@ class PoseDataset:
         return self.image_dir / self.labels.filenames[i]
 
     def load_image(self, i: int) -> np.ndarray:
-        """The i-th image as (H, W) uint8 at the dataset's scale."""
+        """The i-th image as (H, W) uint8 at the dataset's scale (read-only if cached)."""
+        cached = self._cache.get(i)
+        if cached is not None:
+            return cached
+        image = self._read_image(i)
+        with self._cache_lock:
+            if image.nbytes <= self._cache_left and i not in self._cache:
+                image.setflags(write=False)
+                self._cache[i] = image
+                self._cache_left -= image.nbytes
+        return image
+
+    def _read_image(self, i: int) -> np.ndarray:
         path = self.image_path(i)
         image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
         if image is None:
@@ -244,8 +266,10 @@ def open_split(
     scale: float = 1.0,
     skip_bad: bool = False,
     labels_path: str | Path | None = None,
+    cache_mb: float = 0.0,
 ) -> PoseDataset:
-    """Open one split of a SPEED or SPEED+ folder.
+    """Open one split of a SPEED or SPEED+ folder, keeping up to ``cache_mb`` of decoded
+    images in memory.
 
     ``labels_path`` reads the poses of an otherwise unlabelled split from a separate file
     (a held-out label file such as the synthetic set's ``test_labels.json``); its
@@ -277,4 +301,4 @@ def open_split(
             )
     else:
         labels = read_labels(label_file, labelled=labelled, skip_bad=skip_bad)
-    return PoseDataset(labels, image_dir, _camera_for(root, layout), scale=scale, name=f"{root}:{split}")
+    return PoseDataset(labels, image_dir, _camera_for(root, layout), scale=scale, name=f"{root}:{split}", cache_mb=cache_mb)

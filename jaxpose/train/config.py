@@ -161,5 +161,5 @@ class DetectorConfig:
 RUNTIME_FIELDS = (
     "checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop", "candidates", "candidate_min_ratio",
     "test_rotations", "test_flips",
-    "conv_path", "up2_path",
+    "conv_path", "up2_path", "cache_mb",
 )
