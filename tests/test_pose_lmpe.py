@@ -96,9 +96,9 @@ def test_lmpe_noiseless_exact_and_vmappable():
     np.testing.assert_allclose(np.asarray(res.t), fold["t_gt"], rtol=1e-9)
 
 
-@pytest.mark.slow  # ~25-35 s of compilation; run with -m slow
+@pytest.mark.slow  # ~25 s, mostly compilation; run with -m slow
 def test_unrolled_lmpe_gradients_match_finite_differences():
-    """RecursiveCheckpointAdjoint through every LM step, w.r.t. the 2D and 3D landmarks and
+    """Reverse-mode autodiff through every LM step, w.r.t. the 2D and 3D landmarks and
     delta, on one LMPE solve with most residuals in Huber's linear zone."""
     fold = make_fold(1, seed=12, outlier_rate=0.0, noise_px=1.5)
     cfg = RefineConfig(max_lm_steps=100, rtol=1e-12, atol=1e-12, adjoint="unrolled")

@@ -281,8 +281,9 @@ def value_and_grad(mode, grad_problem):
     return _VALUE_AND_GRAD[mode]
 
 
-# The unrolled mode's compilation takes minutes here: it and test_pose_lmpe's unrolled LMPE
-# gradient check are marked slow (pytest -m slow).
+# The unrolled mode's check takes ~40 s alone here (most of it compiling): it and
+# test_pose_lmpe's unrolled LMPE gradient check (~25 s) are marked slow (pytest -m slow);
+# the tuned-schedule gradient (test_ablate_pose) goes through the unrolled adjoint by default.
 # points2d covers the implicit adjoint at the defaults in the default run; the shared inputs
 # (each a separate compilation of the whole derivative) run with pytest -m slow.
 SLOW = pytest.mark.slow
