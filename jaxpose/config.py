@@ -34,7 +34,8 @@ class DataConfig:
     skip_bad: bool = False  # log and skip unreadable images and bad label entries
     # Decoded images kept in memory, up to this many MiB per process (0: none): the two
     # nets' trainings read every image once per epoch each. The synthetic 960x600 set's 6000
-    # images take 3.3 GiB; real SPEED's (1920x1200) 2.2 MiB each.
+    # images take 3.2 GiB; real SPEED's 12000 (1920x1200, 2.2 MiB each) 26 GiB, of which the
+    # default keeps ~15%.
     cache_mb: float = 4096.0
 
 

@@ -11,10 +11,14 @@ import shutil
 import tempfile
 
 # XLA's CPU backend without LLVM's optimisation passes: the suite's time is mostly compiling
-# programs that then run a few times on tiny shapes (5 min 20 s against 6 min 30 s, the same
-# tests passing). Set before JAX starts its backend; subprocesses inherit it, and the tests
-# that set XLA_FLAGS for them add to it.
-os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+# programs that then run a few times on tiny shapes (4 min 20 s against 6 min 30 s, the same
+# tests passing; docs/results.md, "2026-12-17 01:08"). JAXPOSE_TEST_XLA_OPT=default runs the
+# suite with the compiler users get. Set before JAX starts its backend (and only if the
+# level is not set already: xdist's workers inherit the controller's); subprocesses inherit
+# it, and the tests that set XLA_FLAGS for them add to it.
+_flags = os.environ.get("XLA_FLAGS", "")
+if os.environ.get("JAXPOSE_TEST_XLA_OPT") != "default" and "--xla_backend_optimization_level" not in _flags:
+    os.environ["XLA_FLAGS"] = f"{_flags} --xla_backend_optimization_level=0".strip()
 
 import jax  # noqa: E402
 

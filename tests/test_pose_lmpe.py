@@ -16,6 +16,7 @@ from jaxpose.pose.lmpe import (
     PENALTY_PX,
     Problem,
     _LevenbergMarquardt,
+    _unrolled_lm,
     huber_rescale,
     lmpe,
     reprojection,
@@ -165,6 +166,29 @@ def test_closed_form_jacobian_is_autodiffs(dist):
         ))(y, args)
 
     close(derivatives(robust_residuals), derivatives(_autodiff_residuals))
+
+
+# (3, 1e-8) stops at the bound, (60, 1e-5) meets the tolerance first.
+@pytest.mark.parametrize("max_steps, tol", [(3, 1e-8), (60, 1e-5)])
+def test_unrolled_loop_is_optimistix_loop(max_steps, tol):
+    """`_unrolled_lm` (the unrolled adjoint's scan) against optx.least_squares running the same
+    solver: the same iterate, step count and outcome, whether the bound or the tolerance ends it."""
+    fold = make_fold(1, seed=3, outlier_rate=0.1, noise_px=2.0)
+    problem = _problem(fold["points2d"][0], np.ones(11))
+    R = quat_to_rotmat(jnp.asarray(fold["q_gt"][0])) @ rotvec_to_rotmat(jnp.asarray([0.03, -0.02, 0.01]))
+    y0 = jnp.concatenate([jnp.zeros(3), jnp.asarray(fold["t_gt"][0] * 1.05)])
+    args = (problem, R, jnp.asarray(1.0))
+    solver = _LevenbergMarquardt(rtol=tol, atol=tol)
+
+    def reference():
+        sol = optx.least_squares(robust_residuals, solver, y0, args=args, max_steps=max_steps, throw=False)
+        return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+
+    ref = jax.jit(reference)()
+    ours = jax.jit(lambda: _unrolled_lm(solver, y0, args, max_steps))()
+    np.testing.assert_allclose(np.asarray(ours[0]), np.asarray(ref[0]), rtol=1e-12, atol=1e-12)
+    assert (bool(ours[1]), int(ours[2])) == (bool(ref[1]), int(ref[2]))
+    assert (int(ref[2]) == max_steps and not ref[1]) if max_steps == 3 else (ref[1] and int(ref[2]) < max_steps)
 
 
 def test_own_levenberg_marquardt_is_optimistix_step_for_step():

@@ -1,6 +1,6 @@
 """experiments.refine (round trip, config, bad input) and experiments.bench_refine on a tiny set."""
 
-import importlib.util
+import importlib
 import json
 
 import numpy as np
@@ -88,16 +88,25 @@ def test_unknown_setting_names_valid_keys(corr, tmp_path, capsys):
     assert "deltaa" in err and "delta0" in err
 
 
+def _importable(name: str) -> bool:
+    try:
+        importlib.import_module(name)
+        return True
+    except ImportError:
+        return False
+
+
 def test_bench_paths_and_ceres_check(capsys):
     """The benchmark's JAX, OpenCV and scipy paths on a tiny set, and its check against the
-    Ceres loop where the bench extra is installed (the test extra has it): one run, one
-    compilation of each of its programs."""
-    ceres = importlib.util.find_spec("pycolmap") is not None and importlib.util.find_spec("pyceres") is not None
+    Ceres loop (one run, one compilation of each program); without the bench extra's
+    pycolmap and pyceres the check is skipped, after the other paths ran."""
+    ceres = _importable("pycolmap") and _importable("pyceres")
     assert bench_refine.main(["--n", "8", "--repeats", "1", "--steps-sweep", "", "--polish-sweep", "",
                               "--n-slow", "4", "--max-lm-steps", "8"]
                              + (["--check-n", "8"] if ceres else ["--skip-ceres"])) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     by_method = {r["method"].split(" (")[0]: r for r in summary["rows"]}
     assert by_method["jaxpose SA-LMPE"]["S"] < by_method["RANSAC PnP"]["S"]
-    if ceres:
-        assert summary["check"]["pass_1e-6"] and summary["check"]["inlier_masks_differ"] == 0
+    if not ceres:
+        pytest.skip("the Ceres check needs pycolmap and pyceres (the bench extra)")
+    assert summary["check"]["pass_1e-6"] and summary["check"]["inlier_masks_differ"] == 0

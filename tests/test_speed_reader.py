@@ -63,6 +63,8 @@ def test_image_cache_keeps_decoded_images_up_to_its_budget(tmp_path, cache_image
     files may go); the budget bounds how many are kept."""
     root = make_speed(tmp_path / "speed")
     plain = open_split(root, "train")
+    for i in range(3):  # tell the images apart
+        write_image(plain.image_path(i), 96, 60, value=40 * i)
     size_mb = plain.load_image(0).nbytes / 2**20
     ds = open_split(root, "train", cache_mb=cache_images * size_mb)
     first = [ds.load_image(i) for i in range(3)]
@@ -75,8 +77,9 @@ def test_image_cache_keeps_decoded_images_up_to_its_budget(tmp_path, cache_image
         else:
             with pytest.raises(JaxposeInputError, match="file not found"):
                 ds.load_image(i)
-    with pytest.raises(JaxposeInputError, match="cache_mb"):
-        open_split(root, "train", cache_mb=-1)
+    for bad in (-1, float("inf"), float("nan")):
+        with pytest.raises(JaxposeInputError, match="cache_mb"):
+            open_split(root, "train", cache_mb=bad)
 
 
 def test_scale_resizes_image_and_camera(tmp_path):

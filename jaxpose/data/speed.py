@@ -139,8 +139,8 @@ class PoseDataset:
     ):
         if not scale > 0:
             raise JaxposeInputError(f"image scale must be positive, got {scale}")
-        if not cache_mb >= 0:
-            raise JaxposeInputError(f"data.cache_mb must be >= 0, got {cache_mb}")
+        if not 0 <= cache_mb < float("inf"):
+            raise JaxposeInputError(f"data.cache_mb must be a finite number >= 0, got {cache_mb}")
         # Decoded images, kept until the budget is spent (a training draws each image once per
         # epoch in random order, so evicting would not raise the hit rate); shared by the
         # loader's threads.
