@@ -39,7 +39,7 @@ import numpy as np
 from experiments import cv_fold, predict_test
 from experiments.cli import parse_args, run_and_report
 from jaxpose.config import AblationConfig, Config, add_config_arguments, config_to_dict, load_config
-from jaxpose.data import fold_indices, open_split, train_split
+from jaxpose.data import fold_indices, open_training_split
 from jaxpose.errors import JaxposeInputError
 from jaxpose.io import atomic_write_json, atomic_write_text, read_json
 from jaxpose.landmarks import read_landmarks
@@ -114,9 +114,7 @@ def open_run(run_dir: Path) -> Run:
         if stage not in stages:
             raise JaxposeInputError(f"{run_dir / 'stages.json'}: the {stage} stage has not finished; run cv_fold first")
     cfg = predict_test.fold_config(run_dir)
-    root = Path(cfg.data.root)
-    ds = open_split(root, train_split(root), scale=cfg.data.scale, skip_bad=cfg.data.skip_bad,
-                    cache_mb=cfg.data.cache_mb)
+    ds = open_training_split(cfg.data)
     train_idx, held = fold_indices(len(ds), cfg.train.fold, cfg.data.n_folds)
     with np.load(run_dir / "boxes.npz") as f:
         held_boxes, box_valid = f["boxes"], f["valid"]

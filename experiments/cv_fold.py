@@ -55,7 +55,7 @@ from experiments import triangulate as triangulate_cli
 from experiments.cli import parse_args, run_and_report
 from jaxpose import distributed
 from jaxpose.config import Config, add_config_arguments, config_to_dict, load_config
-from jaxpose.data import fold_indices, open_split, train_split
+from jaxpose.data import fold_indices, open_training_split
 from jaxpose.data.synthetic import write_dataset
 from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry import project
@@ -376,8 +376,7 @@ def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True, toget
         _check_run_config(cfg, run_dir)
     runner = StageRunner(run_dir, STAGES, echo=print if writer else _log.info, writer=writer, sync=distributed.barrier)
     runner.run("data", lambda: stage_data(cfg, progress))
-    ds = open_split(cfg.data.root, train_split(cfg.data.root), scale=cfg.data.scale, skip_bad=cfg.data.skip_bad,
-                    cache_mb=cfg.data.cache_mb)
+    ds = open_training_split(cfg.data)
     train_idx, held = fold_indices(len(ds), fold, cfg.data.n_folds)
     runner.run("landmarks", lambda: stage_landmarks(cfg, run_dir))
     points = np.asarray(read_landmarks(run_dir / "landmarks.json").points)

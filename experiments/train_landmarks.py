@@ -22,7 +22,7 @@ import numpy as np
 from experiments.cli import parse_args
 from jaxpose import distributed
 from jaxpose.config import Config, add_config_arguments, config_to_dict, load_config
-from jaxpose.data import fold_indices, open_split, train_split
+from jaxpose.data import fold_indices, open_training_split
 from jaxpose.data.tango import TANGO_LANDMARKS
 from jaxpose.errors import JaxposeInputError
 from jaxpose.io import atomic_write_json
@@ -54,8 +54,7 @@ def setup(args: argparse.Namespace):
         raise JaxposeInputError(
             f"{root}: no dataset; generate one with python -m experiments.make_synthetic --out {root}"
         )
-    ds = open_split(root, train_split(root), scale=cfg.data.scale, skip_bad=cfg.data.skip_bad,
-                    cache_mb=cfg.data.cache_mb)
+    ds = open_training_split(cfg.data)
     points = TANGO_LANDMARKS if args.landmarks is None else read_landmarks(args.landmarks).points
     points = np.asarray(points, np.float64)
     truth = ground_truth(ds, points, cfg.landmarks.margin)

@@ -1,7 +1,10 @@
 """SPEED / SPEED+ readers, the synthetic SPEED-format set, folds and visibility."""
 
 from jaxpose.data.folds import fold_indices, in_frame
-from jaxpose.data.speed import Labels, PoseDataset, Sample, detect_layout, open_split, read_labels, train_split
+from jaxpose.data.speed import (
+    Labels, PoseDataset, Sample, detect_layout, open_split, open_training_split, read_labels,
+    train_split,
+)
 
 __all__ = [
     "Labels",
@@ -11,6 +14,7 @@ __all__ = [
     "fold_indices",
     "in_frame",
     "open_split",
+    "open_training_split",
     "read_labels",
     "train_split",
 ]

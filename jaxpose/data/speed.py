@@ -302,3 +302,10 @@ def open_split(
     else:
         labels = read_labels(label_file, labelled=labelled, skip_bad=skip_bad)
     return PoseDataset(labels, image_dir, _camera_for(root, layout), scale=scale, name=f"{root}:{split}", cache_mb=cache_mb)
+
+
+def open_training_split(data) -> PoseDataset:
+    """The labelled training split of ``data.root`` as a ``DataConfig`` reads it (scale,
+    skip_bad, cache_mb): what the commands that train or score folds open."""
+    return open_split(data.root, train_split(data.root), scale=data.scale, skip_bad=data.skip_bad,
+                      cache_mb=data.cache_mb)
