@@ -247,10 +247,10 @@ def stage_init(cfg, ds, points, run_dir: Path) -> dict:
 
 def stage_refine(cfg, ds, points, run_dir: Path) -> dict:
     # The landmarks RANSAC chose (one candidate each; pose.refine_from_inliers: its consensus
-    # set), from their initial pose.
+    # set), from their initial pose, within the depths the detector's box allows.
     with np.load(run_dir / "init.npz") as f:
-        init, conf = PnPInit(**{k: f[k] for k in PnPInit._fields}), f["confidence"]
-    corr = Correspondences.create(init.refinement_points(cfg.pose), points, ds.camera, init.q, init.t, conf)
+        init, conf, depth = PnPInit(**{k: f[k] for k in PnPInit._fields}), f["confidence"], f["depth_range"]
+    corr = Correspondences.create(init.refinement_points(cfg.pose), points, ds.camera, init.q, init.t, conf, depth)
     t_start = time.perf_counter()
     res = jax.block_until_ready(salmpe(corr, config=cfg.pose))
     seconds = time.perf_counter() - t_start

@@ -84,9 +84,10 @@ def predict_split(cfg: Config, ds, points, det_vars, lm_vars) -> dict:
     uv, conf, ok = predict_landmarks(ds, points, cfg, dataclasses.replace(blank, boxes=boxes), lm_vars, idx, boxes, True,
                                      candidates=cfg.heatmaps.candidates > 1)
     # As in the cv_fold run: RANSAC on the candidates within the boxes' depth range, then
-    # SA-LMPE on the points RANSAC chose.
-    init, chosen_conf, _ = cv_fold.initial_poses(cfg, ds.camera, points, uv, conf, boxes)
-    res = salmpe(Correspondences.create(init.refinement_points(cfg.pose), points, ds.camera, init.q, init.t, chosen_conf), config=cfg.pose)
+    # SA-LMPE on the points RANSAC chose, within the same range.
+    init, chosen_conf, depth = cv_fold.initial_poses(cfg, ds.camera, points, uv, conf, boxes)
+    corr = Correspondences.create(init.refinement_points(cfg.pose), points, ds.camera, init.q, init.t, chosen_conf, depth)
+    res = salmpe(corr, config=cfg.pose)
     return {"q": np.asarray(res.q), "t": np.asarray(res.t), "readable": ok & box_ok, "valid": np.asarray(res.valid)}
 
 

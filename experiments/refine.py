@@ -3,7 +3,10 @@
     python -m experiments.refine --input corr.npz --output poses.npz [--config c.yaml] [--set key=value ...] [--devices N]
 
 Input npz: points2d (B, N, 2) 0-based pixels, points3d (N, 3) metres, K (3, 3), optional
-confidence (B, N), optional q_init (B, 4) and t_init (B, 3) (both or neither). Output npz:
+confidence (B, N), optional q_init (B, 4) and t_init (B, 3) (both or neither), optional
+depth_range (B, 2): the (min, max) depth t_z in metres each image's box allows
+(jaxpose.pose.depth_prior.box_depth_range), which bounds RANSAC's hypotheses and SA-LMPE's
+poses (a pose beyond it is moved onto the nearer bound along its ray, valid False). Output npz:
 q, t, q_init, t_init, inliers, valid (the pose is usable: jaxpose.pose.validity, the
 ``pose.valid_*`` settings), lm_converged (the final round's LM met its tolerance), pose_std.
 An image whose landmarks are degenerate keeps its initial pose, with valid False. The config file's ``pose:`` section and
@@ -36,7 +39,7 @@ from jaxpose.pose.salmpe import Schedule, salmpe_jit
 from jaxpose.pose.sharded import host_device_flag, pad_batch, place, refine_mesh, sharded_salmpe_jit
 
 REQUIRED = ("points2d", "points3d", "K")
-OPTIONAL = ("confidence", "q_init", "t_init")
+OPTIONAL = ("confidence", "q_init", "t_init", "depth_range")
 
 
 def load_refine_config(path: str | None, overrides: list[str]) -> RefineConfig:
@@ -73,7 +76,7 @@ def load_correspondences(path: str | Path) -> dict:
             "points3d": _array(data, "points3d", 2, (3,)),
             "K": _array(data, "K", 2, (3, 3)),
         }
-        shapes = {"confidence": (2, ()), "q_init": (2, (4,)), "t_init": (2, (3,))}
+        shapes = {"confidence": (2, ()), "q_init": (2, (4,)), "t_init": (2, (3,)), "depth_range": (2, (2,))}
         for key, (ndim, last) in shapes.items():
             if key in data.files:
                 out[key] = _array(data, key, ndim, last)
@@ -82,7 +85,7 @@ def load_correspondences(path: str | Path) -> dict:
         raise JaxposeInputError(
             f"{path}: 'points3d' has {out['points3d'].shape[0]} landmarks but 'points2d' has N = {N}"
         )
-    expect = {"confidence": (B, N), "q_init": (B, 4), "t_init": (B, 3)}
+    expect = {"confidence": (B, N), "q_init": (B, 4), "t_init": (B, 3), "depth_range": (B, 2)}
     for key, shape in expect.items():
         if key in out and out[key].shape != shape:
             raise JaxposeInputError(f"{path}: {key!r} must have shape {shape}, got {out[key].shape}")
@@ -109,11 +112,13 @@ def refine_file(input_path: str, output_path: str, config: RefineConfig, devices
     if "q_init" in arrays:
         q_init, t_init = arrays["q_init"], arrays["t_init"]
     else:
-        init = ransac_pnp(arrays["points2d"], arrays["points3d"], arrays["K"], None, arrays.get("confidence"), config)
+        init = ransac_pnp(arrays["points2d"], arrays["points3d"], arrays["K"], None, arrays.get("confidence"), config,
+                          depth_range=arrays.get("depth_range"))
         q_init, t_init, points2d = init.q, init.t, init.refinement_points(config)
     init_s = time.perf_counter() - t0
 
-    corr = Correspondences.create(points2d, arrays["points3d"], camera, q_init, t_init, arrays.get("confidence"))
+    corr = Correspondences.create(points2d, arrays["points3d"], camera, q_init, t_init, arrays.get("confidence"),
+                                  arrays.get("depth_range"))
     args = (corr, Schedule.from_config(config))
     if mesh is None:
         fn = functools.partial(salmpe_jit.lower, config=config)

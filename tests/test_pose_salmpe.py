@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from experiments.bench_refine import SPEED_K, make_fold
 from jaxpose.data.tango import TANGO_LANDMARKS
+from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry.host import project_np
 from jaxpose.geometry import Camera
 from jaxpose.metrics import rotation_error_rad
@@ -34,8 +35,8 @@ def perturbed_init(fold, seed=0, angle_deg=2.0):
     return q, fold["t_gt"] * (1 + 0.02 * rng.normal(size=(n, 1)))
 
 
-def run(points2d, q0, t0, confidence=None, config=CFG):
-    res = salmpe(Correspondences.create(points2d, TANGO_LANDMARKS, CAMERA, q0, t0, confidence), config=config)
+def run(points2d, q0, t0, confidence=None, config=CFG, depth_range=None):
+    res = salmpe(Correspondences.create(points2d, TANGO_LANDMARKS, CAMERA, q0, t0, confidence, depth_range), config=config)
     return jax.tree.map(np.asarray, res)
 
 
@@ -200,6 +201,32 @@ def test_bad_input_is_flagged_and_leaves_the_batch_alone(noisy, case):
         assert not out.lm_converged[0] and not out.inliers[0].any() and np.isinf(out.pose_std[0]).all()
 
 
+def test_a_pose_beyond_the_depth_range_is_moved_onto_its_nearer_bound(noisy):
+    """A solve outside corr.depth_range (what the image's box allows) keeps its rotation and
+    the ray of its body origin, at the nearer bound's depth, flagged invalid; a range that
+    holds the solve changes nothing."""
+    fold, q0, t0, free = noisy
+    z = free.t[:, 2]
+    lo, hi = 0.5 * z, 2.0 * z
+    hi[4:6] = 0.8 * z[4:6]  # the solve lies beyond the range
+    lo[6:] = 1.5 * z[6:]  # ... or before it
+    res = run(fold["points2d"], q0, t0, fold["confidence"], depth_range=np.stack([lo, hi], -1))
+    np.testing.assert_array_equal(res.q, free.q)
+    np.testing.assert_array_equal(res.t[:4], free.t[:4])
+    np.testing.assert_array_equal(res.valid[:4], free.valid[:4])
+    np.testing.assert_allclose(res.t[4:, 2], np.concatenate([hi[4:6], lo[6:]]), rtol=1e-12)
+    np.testing.assert_allclose(res.t[4:] / res.t[4:, 2:], free.t[4:] / free.t[4:, 2:], rtol=1e-12)
+    assert free.valid.all() and not res.valid[4:].any()
+
+
+@pytest.mark.parametrize("row", [[1.0, 0.5], [-1.0, 2.0], [np.nan, 2.0]])
+def test_bad_depth_range_is_an_error_naming_it(row):
+    fold = make_fold(2, seed=1)
+    with pytest.raises(JaxposeInputError, match=r"depth_range rows \[1\]"):
+        Correspondences.create(fold["points2d"], TANGO_LANDMARKS, CAMERA, fold["q_gt"], fold["t_gt"],
+                               depth_range=np.array([[0.0, np.inf], row]))
+
+
 def test_close_range_keeps_landmarks_in_front():
     fold = make_fold(B, seed=11, outlier_rate=0.1, range_m=(1.0, 1.3))
     q0, t0 = perturbed_init(fold, angle_deg=5.0)
@@ -240,8 +267,12 @@ def grad_problem():
     z[3] = np.nan
     rng = np.random.default_rng(3)
     weights = (jnp.asarray(rng.normal(size=(GRAD_B, 4))), jnp.asarray(rng.normal(size=(GRAD_B, 3))))
+    # Image 1's box allows no more than 0.8 of its depth: its pose is moved onto that bound,
+    # so the derivatives of the move are checked too.
+    depth_range = np.tile([0.0, np.inf], (GRAD_B, 1))
+    depth_range[1, 1] = 0.8 * fold["t_gt"][1, 2]
     theta = {
-        "corr": Correspondences.create(z, TANGO_LANDMARKS, CAMERA, q0, t0),
+        "corr": Correspondences.create(z, TANGO_LANDMARKS, CAMERA, q0, t0, depth_range=depth_range),
         "delta_min": jnp.asarray(GRAD_CFG.delta_min),  # the final round's Huber scale
     }
     return weights, theta
@@ -298,7 +329,8 @@ def test_gradients_match_finite_differences_at_the_defaults(grad_problem, mode, 
     theta = grad_problem[-1]
     f = value_and_grad(mode, grad_problem)
     (_, (masks, lm_converged, valid)), grads = f(theta)
-    assert np.asarray(lm_converged[:3]).all() and np.asarray(valid[:3]).all() and not valid[3]
+    valid = np.asarray(valid)
+    assert np.asarray(lm_converged[:3]).all() and valid[[0, 2]].all() and not valid[1] and not valid[3]
     assert not np.asarray(masks[2, -1, [1, 8]]).any()  # the outliers are out
     assert isinstance(grads["corr"], Correspondences)
     for key, g in jax.tree_util.tree_leaves_with_path(grads):

@@ -48,6 +48,19 @@ def test_round_trip(corr, tmp_path, capsys):
                         "--set", "t_max=6", "--set", "pose.delta0=4"]) == 0
     with np.load(tmp_path / "p2.npz") as res2:
         np.testing.assert_array_equal(res2["q_init"], q_init)
+        t2 = res2["t"]
+    # A depth range that ends before image 0's pose moves that pose onto its bound, flagged.
+    depth = np.tile([0.0, np.inf], (8, 1))
+    depth[0, 1] = 0.8 * fold["t_gt"][0, 2]
+    path3 = tmp_path / "with_range.npz"
+    with np.load(path2) as d:
+        np.savez(path3, **dict(d), depth_range=depth)
+    assert refine.main(["--input", str(path3), "--output", str(tmp_path / "p3.npz"), "--config", str(config),
+                        "--set", "t_max=6", "--set", "pose.delta0=4"]) == 0
+    with np.load(tmp_path / "p3.npz") as res3:
+        np.testing.assert_allclose(res3["t"][0, 2], depth[0, 1], rtol=1e-12)
+        np.testing.assert_array_equal(res3["t"][1:], t2[1:])
+        assert not res3["valid"][0] and res3["valid"][1:].all()
 
 
 def _bad(path, tmp_path, **changes):
@@ -73,6 +86,8 @@ def _bad(path, tmp_path, **changes):
         ({"points2d": np.full((8, 11, 2), "x")}, "points2d"),
         ({"confidence": np.ones((8, 10))}, "confidence"),
         ({"q_init": np.zeros((8, 4))}, "t_init"),
+        ({"depth_range": np.ones((8, 3))}, "depth_range"),
+        ({"depth_range": np.tile([2.0, 1.0], (8, 1))}, "depth_range"),
     ],
 )
 def test_bad_input_names_the_array(corr, tmp_path, capsys, changes, named):

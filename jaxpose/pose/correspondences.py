@@ -21,7 +21,7 @@ from jaxpose.geometry import Camera
 
 # The fields that have one row per image (split over devices, padded, vmapped); the others
 # (the landmarks and the camera) are shared by the batch.
-PER_IMAGE = ("points2d", "q0", "t0", "confidence")
+PER_IMAGE = ("points2d", "q0", "t0", "confidence", "depth_range")
 
 
 # A frozen dataclass registered as a pytree (every field a leaf, ``dist`` None an empty
@@ -38,6 +38,9 @@ class Correspondences:
     q0: Float[Array, "batch 4"]  # initial pose, scalar-first body -> camera
     t0: Float[Array, "batch 3"]  # metres
     confidence: Float[Array, "batch n"]  # heatmap confidences
+    # (min, max) of the body origin's depth t_z (m) that the image's box allows
+    # (jaxpose.pose.depth_prior); SA-LMPE keeps its pose within it. Default (0, inf).
+    depth_range: Float[Array, "batch 2"]
 
     @classmethod
     def create(
@@ -48,20 +51,33 @@ class Correspondences:
         q0: Float[Array, "batch 4"],
         t0: Float[Array, "batch 3"],
         confidence: Float[Array, "batch n"] | None = None,
+        depth_range: Float[Array, "batch 2"] | None = None,
     ) -> Correspondences:
-        """The checked batch. ``confidence`` defaults to ones. A camera whose distortion is
+        """The checked batch. ``confidence`` defaults to ones, ``depth_range`` to (0, inf)
+        (rows of min <= max, min >= 0, when concrete). A camera whose distortion is
         concretely zero takes the distortion-free path (the polynomial and its Jacobian are a
         large part of an LM step); a traced one (e.g. differentiated) keeps it. Works on
         traced arrays (the shape checks are static; the camera's values are checked when concrete)."""
         points2d = _checked("points2d", points2d, "(batch, n, 2)", (None, None, 2))
         batch, n = points2d.shape[:2]
         confidence = jnp.ones((batch, n)) if confidence is None else confidence
+        if depth_range is None:
+            depth_range = jnp.tile(jnp.array([0.0, jnp.inf]), (batch, 1))
+        depth_range = _checked("depth_range", depth_range, "(batch, 2)", (batch, 2))
+        if not isinstance(depth_range, jax.core.Tracer):
+            d = np.asarray(depth_range)
+            bad = np.flatnonzero(~((d[:, 0] >= 0) & (d[:, 0] <= d[:, 1])))
+            if bad.size:
+                raise JaxposeInputError(
+                    f"Correspondences: depth_range rows {bad[:5].tolist()} are not 0 <= min <= max: {d[bad[:3]].tolist()}"
+                )
         arrays = {
             "points3d": _checked("points3d", points3d, "(n, 3)", (n, 3)),
             "K": _checked("K", camera.K, "(3, 3)", (3, 3)),
             "q0": _checked("q0", q0, "(batch, 4)", (batch, 4)),
             "t0": _checked("t0", t0, "(batch, 3)", (batch, 3)),
             "confidence": _checked("confidence", confidence, "(batch, n)", (batch, n)),
+            "depth_range": depth_range,
         }
         if not any(isinstance(a, jax.core.Tracer) for a in (camera.K, camera.dist)):
             camera.validate("Correspondences: camera")  # e.g. a zero focal length, named as K

@@ -18,7 +18,9 @@ collinear, non-finite inputs, every usable point behind the camera at the initia
 return their initial pose with valid=False and lm_converged=False. They still run, on a
 well-posed stand-in problem, so that no NaN reaches their outputs or the gradients with
 respect to the landmarks and K that the batch shares. Every other image gets its refined
-pose and ``valid`` by the criteria of jaxpose.pose.validity.
+pose and ``valid`` by the criteria of jaxpose.pose.validity; a refined pose beyond the
+image's ``depth_range`` (what its box allows) is moved along its ray onto the nearer bound,
+with valid=False.
 """
 
 from __future__ import annotations
@@ -79,7 +81,8 @@ class SALMPEResult(NamedTuple):
     # image that was not solved. This was ``converged``: renamed, as it says nothing of validity.
     lm_converged: Bool[Array, " batch"]
     num_steps: Int[Array, " batch"]  # LM steps over all rounds
-    round_q: Float[Array, "batch rounds 4"]  # T_1 .. T_tmax
+    # T_1 .. T_tmax, the rounds' solutions (t above may differ: moved into corr.depth_range)
+    round_q: Float[Array, "batch rounds 4"]
     round_t: Float[Array, "batch rounds 3"]
     round_inliers: Bool[Array, "batch rounds n"]  # H_1 .. H_tmax
     pose_std: Float[Array, "batch 6"]  # rotation (deg, camera axes), translation (m); inf if unknown
@@ -166,6 +169,15 @@ def _salmpe_one(corr: Correspondences, schedule: Schedule, config: RefineConfig)
     # initial pose is returned, flagged.
     depth_ok = (t[2] >= config.valid_min_depth_m) & (t[2] <= config.valid_max_depth_m)
     good = solvable & _all_finite(q) & _all_finite(t) & jax.lax.stop_gradient(depth_ok)
+    # A solve beyond the depths the image's box allows (corr.depth_range) followed landmarks
+    # that crowd into part of the satellite or onto another object (a pose at 208 m for a
+    # satellite at 3.4 m seen, from an image where RANSAC had found no consensus). Its pose is
+    # moved along its ray onto the nearer bound: the same rotation and image position of the
+    # body origin, at a distance the box allows. Flagged invalid (not an LM solution).
+    lo, hi = corr.depth_range[0], corr.depth_range[1]
+    in_range = jax.lax.stop_gradient((t[2] >= lo) & (t[2] <= hi))
+    pulled = t * (jnp.clip(t[2], lo, hi) / jnp.where(in_range | ~depth_ok, 1.0, t[2]))
+    t = jnp.where(in_range | ~depth_ok, t, pulled)
     kept = (keep >= 0.5) & good
     final = Problem(z, X, K, dist, kept.astype(X.dtype))
     r, _ = reprojection(R, t, final)
@@ -178,7 +190,7 @@ def _salmpe_one(corr: Correspondences, schedule: Schedule, config: RefineConfig)
         q=jnp.where(good, q, q_init),
         t=jnp.where(good, t, t_init),
         inliers=kept,
-        valid=jax.lax.stop_gradient(good & usable),
+        valid=jax.lax.stop_gradient(good & usable & in_range),
         lm_converged=good & oks[-1],
         num_steps=jnp.sum(steps),
         round_q=jnp.where(good, rotmat_to_quat(Rs), q_init),
