@@ -440,7 +440,8 @@ def run_all(cfg: Config, run_dir: Path, progress: bool = True, together: bool = 
         "per_fold": per_fold,
         # Means pool the folds' images; medians are the folds' medians averaged.
         **{
-            sec: {k: (pooled(sec, k).tolist() if isinstance(per_fold[0][sec][k], list) else float(pooled(sec, k)))
+            sec: {k: (int(n.sum()) if k == "n_images" else
+                      pooled(sec, k).tolist() if isinstance(v, list) else float(pooled(sec, k)))
                   for k, v in per_fold[0][sec].items() if isinstance(v, (int, float, list))}
             for sec in ("detection", "detection_refined", "landmarks", "landmarks_chosen", "init", "refined")
         },

@@ -204,3 +204,24 @@ def test_predict_test_needs_a_finished_run(tmp_path, capsys):
 
     assert predict_test.main(["--run", str(tmp_path)]) == 2
     assert "no finished cv_fold run" in capsys.readouterr().err
+
+
+def test_fold_all_pools_the_folds_images(killed_then_resumed, tmp_path, monkeypatch):
+    """--fold all: means weighted by the folds' images, counts summed (its folds are the
+    tiny run's metrics, the second with another S and half the images)."""
+    from jaxpose.config import load_config
+
+    tmp, *_ = killed_then_resumed
+    one = json.loads((tmp / "run" / "metrics.json").read_text())
+    two = json.loads(json.dumps(one))
+    two["n_images"] = two["refined"]["n_images"] = two["init"]["n_images"] = one["n_images"] // 2
+    two["refined"]["S"] = one["refined"]["S"] + 1.0
+    folds = {1: one, 2: two}
+    monkeypatch.setattr(cv_fold, "run_fold", lambda cfg, f, *a: folds[f])
+    agg = cv_fold.run_all(load_config(None, ["data.n_folds=2"]), tmp_path / "all", progress=False)
+    n1, n2 = one["n_images"], two["n_images"]
+    assert agg["n_images"] == agg["refined"]["n_images"] == agg["init"]["n_images"] == n1 + n2
+    np.testing.assert_allclose(agg["refined"]["S"], one["refined"]["S"] + n2 / (n1 + n2))
+    assert agg["invalid_poses"] == 2 * one["invalid_poses"]
+    assert json.loads((tmp_path / "all" / "metrics.json").read_text())["n_images"] == n1 + n2
+    assert (tmp_path / "all" / "report.md").exists()
