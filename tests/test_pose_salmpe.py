@@ -217,6 +217,8 @@ def test_a_pose_beyond_the_depth_range_is_moved_onto_its_nearer_bound(noisy):
     np.testing.assert_allclose(res.t[4:, 2], np.concatenate([hi[4:6], lo[6:]]), rtol=1e-12)
     np.testing.assert_allclose(res.t[4:] / res.t[4:, 2:], free.t[4:] / free.t[4:, 2:], rtol=1e-12)
     assert free.valid.all() and not res.valid[4:].any()
+    np.testing.assert_array_equal(res.pose_std[:4], free.pose_std[:4])
+    assert np.isinf(res.pose_std[4:]).all()  # not an LM solution: no uncertainty from it
 
 
 @pytest.mark.parametrize("row", [[1.0, 0.5], [-1.0, 2.0], [np.nan, 2.0]])

@@ -196,7 +196,7 @@ def _salmpe_one(corr: Correspondences, schedule: Schedule, config: RefineConfig)
         round_q=jnp.where(good, rotmat_to_quat(Rs), q_init),
         round_t=jnp.where(good, ts, t_init),
         round_inliers=(keeps >= 0.5) & good,
-        pose_std=jnp.where(good, std, jnp.inf),
+        pose_std=jnp.where(good & in_range, std, jnp.inf),
     )
 
 
