@@ -176,8 +176,8 @@ def _salmpe_one(corr: Correspondences, schedule: Schedule, config: RefineConfig)
     # body origin, at a distance the box allows. Flagged invalid (not an LM solution).
     lo, hi = corr.depth_range[0], corr.depth_range[1]
     in_range = jax.lax.stop_gradient((t[2] >= lo) & (t[2] <= hi))
-    pulled = t * (jnp.clip(t[2], lo, hi) / jnp.where(in_range | ~depth_ok, 1.0, t[2]))
-    t = jnp.where(in_range | ~depth_ok, t, pulled)
+    stays = in_range | ~depth_ok  # (a solve off the plausible depths gets the initial pose, below)
+    t = jnp.where(stays, t, t * (jnp.clip(t[2], lo, hi) / jnp.where(stays, 1.0, t[2])))
     kept = (keep >= 0.5) & good
     final = Problem(z, X, K, dist, kept.astype(X.dtype))
     r, _ = reprojection(R, t, final)
