@@ -5,7 +5,7 @@
 Input npz: points2d (B, N, 2) 0-based pixels, points3d (N, 3) metres, K (3, 3), optional
 confidence (B, N), optional q_init (B, 4) and t_init (B, 3) (both or neither), optional
 depth_range (B, 2): the (min, max) depth t_z in metres each image's box allows
-(jaxpose.pose.depth_prior.box_depth_range), which bounds RANSAC's hypotheses and SA-LMPE's
+(jaxpose.pose.depth_prior.box_depth_range; rows 0 <= min <= max, no NaN), which bounds RANSAC's hypotheses and SA-LMPE's
 poses (a pose beyond it is moved onto the nearer bound along its ray, valid False). Output npz:
 q, t, q_init, t_init, inliers, valid (the pose is usable: jaxpose.pose.validity, the
 ``pose.valid_*`` settings), lm_converged (the final round's LM met its tolerance), pose_std.
@@ -93,6 +93,15 @@ def load_correspondences(path: str | Path) -> dict:
         raise JaxposeInputError(f"{path}: 'K' is not finite: {out['K'].tolist()}")
     if not np.all(np.isfinite(out["points3d"])):
         raise JaxposeInputError(f"{path}: 'points3d' has non-finite landmarks (they are shared by every image)")
+    if "depth_range" in out:
+        # Checked here, before RANSAC runs: SA-LMPE takes no NaN row (ransac_pnp would read one
+        # as "no prior"), so the file is rejected before anything is computed.
+        d = out["depth_range"]
+        bad = np.flatnonzero(~((d[:, 0] >= 0) & (d[:, 0] <= d[:, 1])))
+        if bad.size:
+            raise JaxposeInputError(
+                f"{path}: 'depth_range' rows {bad[:5].tolist()} are not 0 <= min <= max (no NaN): {d[bad[:3]].tolist()}"
+            )
     return out
 
 

@@ -88,6 +88,7 @@ def _bad(path, tmp_path, **changes):
         ({"q_init": np.zeros((8, 4))}, "t_init"),
         ({"depth_range": np.ones((8, 3))}, "depth_range"),
         ({"depth_range": np.tile([2.0, 1.0], (8, 1))}, "depth_range"),
+        ({"depth_range": np.tile([np.nan, 1.0], (8, 1))}, "depth_range' rows [0, 1, 2, 3, 4]"),
     ],
 )
 def test_bad_input_names_the_array(corr, tmp_path, capsys, changes, named):
