@@ -116,14 +116,18 @@ def error_histograms(errors: dict[str, np.ndarray], path: str | Path, max_px: fl
     return _save(fig, path)
 
 
-def scores_over_rounds(scores: dict[str, np.ndarray], path: str | Path) -> Path:
+def scores_over_rounds(scores: dict[str, np.ndarray], path: str | Path, final: dict[str, float] | None = None) -> Path:
     """S_R, S_T and S (means over the images) after each SA-LMPE round; round 0 is the
-    initial pose."""
+    initial pose. ``final``: the same scores of the returned poses, drawn one step past the
+    last round (they differ from it where a pose was moved into its depth range)."""
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for label, values in scores.items():
         values = np.asarray(values, dtype=np.float64)
-        ax.plot(np.arange(len(values)), values, marker="o", label=label)
-    ax.set_xlabel("SA-LMPE round (0 = RANSAC initial pose)")
+        line, = ax.plot(np.arange(len(values)), values, marker="o", label=label)
+        if final is not None:
+            ax.plot([len(values) - 1, len(values)], [values[-1], final[label]], ls=":", marker="*",
+                    markevery=[1], ms=10, color=line.get_color())
+    ax.set_xlabel("SA-LMPE round (0 = RANSAC initial pose" + (", last = returned poses)" if final else ")"))
     ax.set_ylabel("mean score")
     ax.set_yscale("log")
     ax.grid(True, which="both", alpha=0.3)
