@@ -82,10 +82,14 @@ train:
   # for ~40% more training time (the run's 20-minute target is missed either way).
   # (docs/results.md: "2026-12-16 17:50 — more data, longer training, SA-LMPE's start";
   # "2026-12-16 23:10 — ten epochs")
-  epochs: 10
+  # 12 epochs with the 32-channel detector stem, fold 1 / fold 2 from scratch: landmark median
+  # 2.27 / 2.12 px, mean S after SA-LMPE 0.273 / 0.265, against 2.43 / 2.31 px and 0.315 /
+  # 0.293 with 10 epochs and the 64-channel stem; 27.9 / 29.5 min against 24.4-25.2 (quiet
+  # folds 3 and 4). (docs/results.md: "2026-12-17 05:25" and "06:15")
+  epochs: 12
   batch_size: 8  # twice the updates per epoch
   lr: 0.002
-  lr_step_epochs: [7.8, 9.2]  # at 78% and 92% of the run, as before
+  lr_step_epochs: [9.35, 11.05]  # at 78% and 92% of the run, as before
   checkpoint_every: 400
   workers: 2
   prefetch: 4
@@ -98,10 +102,14 @@ train:
 detector:
   model:
     # Fold 1, 12 epochs: mean IoU 0.54 at width 16 (369 s under load 5), 0.43 at width 8
-    # (353 s), 0.44 at width 8 with input 192 (709 s). The official 64-channel stem stays: with
-    # 32 channels, 10 epochs gave IoU 0.487 / 0.551 against 0.531 / 0.591.
-    # (docs/results.md: "first probes of the quick config"; "Detector probes")
+    # (353 s), 0.44 at width 8 with input 192 (709 s). (docs/results.md: "first probes of the
+    # quick config"; "Detector probes")
     width: 16
+    # Half the official stem: its second conv was ~230 ms of the ~800 ms step at 64 channels.
+    # Fold 1 / fold 2 from scratch, with 12 landmark epochs: IoU 0.710 / 0.705 against 0.700 /
+    # 0.711 with 64 channels, the two nets' joint stage 869 / 858 s against 1115 s (fold 3).
+    # (docs/results.md: "2026-12-17 05:25" and "06:15")
+    stem_channels: 32
     stage1_planes: 32
     stage1_blocks: 1
     stage_modules: [1, 1, 1]
