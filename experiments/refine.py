@@ -5,8 +5,9 @@
 Input npz: points2d (B, N, 2) 0-based pixels, points3d (N, 3) metres, K (3, 3), optional
 confidence (B, N), optional q_init (B, 4) and t_init (B, 3) (both or neither), optional
 depth_range (B, 2): the (min, max) depth t_z in metres each image's box allows
-(jaxpose.pose.depth_prior.box_depth_range; rows 0 <= min <= max, no NaN), which bounds RANSAC's hypotheses and SA-LMPE's
-poses (a pose beyond it is moved onto the nearer bound along its ray, valid False). Output npz:
+(jaxpose.pose.depth_prior.box_depth_range; rows 0 <= min <= max, no NaN), which bounds
+RANSAC's hypotheses and SA-LMPE's poses (a pose beyond it is moved onto the nearer bound
+along its ray, valid False). Output npz:
 q, t, q_init, t_init, inliers, valid (the pose is usable: jaxpose.pose.validity, the
 ``pose.valid_*`` settings), lm_converged (the final round's LM met its tolerance), pose_std.
 An image whose landmarks are degenerate keeps its initial pose, with valid False. The config file's ``pose:`` section and
