@@ -332,9 +332,10 @@ def stage_report(run_dir, truth, held, ds, points, rng_seed: int = 0) -> dict:
     rounds = [pose_report(q_gt, t_gt, init["q"][valid], init["t"][valid])]
     rounds += [pose_report(q_gt, t_gt, ref["round_q"][valid, r], ref["round_t"][valid, r]) for r in range(ref["round_q"].shape[1])]
     returned = pose_report(q_gt, t_gt, ref["q"][valid], ref["t"][valid])
-    figures.scores_over_rounds({k: [r[k] for r in rounds] for k in ("S_R", "S_T", "S")}, fig_dir / "scores_over_rounds.png",
-                               final={k: returned[k] for k in ("S_R", "S_T", "S")})
-    metrics["scores_over_rounds"] = {k: [r[k] for r in rounds] for k in ("S_R", "S_T", "S")}
+    keys = ("S_R", "S_T", "S")
+    metrics["scores_over_rounds"] = {k: [r[k] for r in rounds] for k in keys}
+    figures.scores_over_rounds(metrics["scores_over_rounds"], fig_dir / "scores_over_rounds.png",
+                               final={k: returned[k] for k in keys})
     return metrics
 
 

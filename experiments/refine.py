@@ -36,6 +36,7 @@ from jaxpose.io import atomic_write
 from jaxpose.pose.config import RefineConfig
 from jaxpose.pose.ransac import ransac_pnp
 from jaxpose.pose.correspondences import Correspondences
+from jaxpose.pose.depth_prior import depth_rows_ok
 from jaxpose.pose.salmpe import Schedule, salmpe_jit
 from jaxpose.pose.sharded import host_device_flag, pad_batch, place, refine_mesh, sharded_salmpe_jit
 
@@ -98,7 +99,7 @@ def load_correspondences(path: str | Path) -> dict:
         # Checked here, before RANSAC runs: SA-LMPE takes no NaN row (ransac_pnp would read one
         # as "no prior"), so the file is rejected before anything is computed.
         d = out["depth_range"]
-        bad = np.flatnonzero(~((d[:, 0] >= 0) & (d[:, 0] <= d[:, 1])))
+        bad = np.flatnonzero(~depth_rows_ok(d))
         if bad.size:
             raise JaxposeInputError(
                 f"{path}: 'depth_range' rows {bad[:5].tolist()} are not 0 <= min <= max (no NaN): {d[bad[:3]].tolist()}"

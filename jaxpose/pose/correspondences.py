@@ -18,6 +18,7 @@ from jaxtyping import Array, Float
 
 from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry import Camera
+from jaxpose.pose.depth_prior import depth_rows_ok
 
 # The fields that have one row per image (split over devices, padded, vmapped); the others
 # (the landmarks and the camera) are shared by the batch.
@@ -66,7 +67,7 @@ class Correspondences:
         depth_range = _checked("depth_range", depth_range, "(batch, 2)", (batch, 2))
         if not isinstance(depth_range, jax.core.Tracer):
             d = np.asarray(depth_range)
-            bad = np.flatnonzero(~((d[:, 0] >= 0) & (d[:, 0] <= d[:, 1])))
+            bad = np.flatnonzero(~depth_rows_ok(d))
             if bad.size:
                 raise JaxposeInputError(
                     f"Correspondences: depth_range rows {bad[:5].tolist()} are not 0 <= min <= max: {d[bad[:3]].tolist()}"

@@ -23,6 +23,12 @@ from jaxpose.errors import JaxposeInputError
 from jaxpose.pose.config import RefineConfig
 
 
+def depth_rows_ok(depth_range: Float[np.ndarray, "b 2"]) -> np.ndarray:
+    """(B,) bool: the rows of a (min, max) depth range that are 0 <= min <= max (NaN fails)."""
+    d = np.asarray(depth_range, dtype=np.float64)
+    return (d[:, 0] >= 0) & (d[:, 0] <= d[:, 1])
+
+
 def model_extents(points3d: Float[np.ndarray, "n 3"]) -> tuple[float, float, float]:
     """(d_min, d_max, r) of a landmark set: its smallest width over all directions, its
     diameter, and the largest distance of a landmark from the body origin (metres).

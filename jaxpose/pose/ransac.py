@@ -39,6 +39,7 @@ from jaxtyping import Bool, Float, Int
 from jaxpose.errors import JaxposeInputError
 from jaxpose.pose.validity import validity_checks
 from jaxpose.pose.config import RefineConfig
+from jaxpose.pose.depth_prior import depth_rows_ok
 from jaxpose.pose.p3p import p3p
 
 # Stage that produced each pose (PnPInit.stage).
@@ -145,8 +146,8 @@ def _depth_ranges(B: int, depth_range, config: RefineConfig) -> np.ndarray:
     if prior.shape != (B, 2):
         raise JaxposeInputError(f"ransac_pnp: depth_range must be (B, 2) = {(B, 2)} (min, max t_z), got {prior.shape}")
     known = ~np.any(np.isnan(prior), -1)
-    if np.any(known & ~((prior[:, 0] >= 0) & (prior[:, 0] <= prior[:, 1]))):
-        rows = np.nonzero(known & ~((prior[:, 0] >= 0) & (prior[:, 0] <= prior[:, 1])))[0]
+    rows = np.flatnonzero(known & ~depth_rows_ok(prior))
+    if rows.size:
         raise JaxposeInputError(f"ransac_pnp: depth_range rows {rows[:5].tolist()} are not 0 <= min <= max")
     out[known, 0] = np.maximum(out[known, 0], prior[known, 0])
     out[known, 1] = np.minimum(out[known, 1], prior[known, 1])
