@@ -178,10 +178,11 @@ def test_test_views_must_form_a_group():
         DetectorConfig(test_flips=3)
 
 
-def test_recrop_predicts_again_around_the_box_of_the_previous_landmarks(tiny):
+@pytest.mark.parametrize("first_margin", [None, 1.6])
+def test_recrop_predicts_again_around_the_box_of_the_previous_landmarks(tiny, first_margin):
     cfg, ds, truth = tiny
     recrop = 1  # covers the first pass too
-    cfg = _with_heatmaps(cfg, recrop=recrop)
+    cfg = _with_heatmaps(cfg, recrop=recrop, first_margin=first_margin)
     task = landmark_task(ds, TANGO_LANDMARKS, cfg, truth)
     variables = init_variables(task.model, (1, 64, 64, 1), seed=0, scheme="he")
     idx = np.arange(len(ds))
@@ -189,13 +190,29 @@ def test_recrop_predicts_again_around_the_box_of_the_previous_landmarks(tiny):
     boxes = truth.boxes + np.array([6.0, -4.0, 6.0, -4.0])
     uv, conf, valid = predict_landmarks(ds, TANGO_LANDMARKS, cfg, truth, variables, idx, boxes)
     expected_boxes = boxes
-    for _ in range(1 + recrop):
-        passed = landmark_task(ds, TANGO_LANDMARKS, cfg, truth, boxes=expected_boxes)
+    for p in range(1 + recrop):
+        margin = (first_margin or cfg.heatmaps.margin) if p == 0 else cfg.heatmaps.margin
+        passed = landmark_task(ds, TANGO_LANDMARKS, cfg, truth, boxes=expected_boxes, margin=margin)
         expected = predict_all(passed, cfg, variables, idx, 4, 1)
-        expected_boxes = np.asarray(landmark_boxes(jnp.asarray(expected[0]), ds.camera, cfg.landmarks.margin))
+        if p == 0:
+            first_boxes = expected_boxes = np.asarray(
+                landmark_boxes(jnp.asarray(expected[0]), ds.camera, cfg.landmarks.margin)
+            )
     np.testing.assert_allclose(uv, expected[0], atol=1e-6)
     np.testing.assert_allclose(conf, expected[1], atol=1e-6)
     assert valid.all() and np.all(np.isfinite(uv))
+    if first_margin is not None:
+        # The first crops are looser than the later ones, so the second pass starts elsewhere.
+        plain = landmark_task(ds, TANGO_LANDMARKS, cfg, truth, boxes=boxes)
+        plain_uv = predict_all(plain, cfg, variables, idx, 4, 1)[0]
+        plain_boxes = landmark_boxes(jnp.asarray(plain_uv), ds.camera, cfg.landmarks.margin)
+        assert not np.allclose(first_boxes, np.asarray(plain_boxes), atol=1e-3)
+
+
+@pytest.mark.parametrize("key,value", [("margin", 0.0), ("first_margin", -1.0), ("first_margin", float("nan"))])
+def test_crop_margins_must_be_positive(key, value):
+    with pytest.raises(JaxposeInputError, match=f"heatmaps.{key} must be a positive number"):
+        HeatmapConfig(**{key: value})
 
 
 def test_rectangular_detector_window_letterboxes_the_image_at_its_aspect(tiny):

@@ -194,6 +194,14 @@ def test_a_field_added_since_the_checkpoint_at_its_default_is_no_difference():
     assert config_differences(older, changed) == ["train.warmup_epochs: checkpoint has '<absent>', this run has 2.0"]
 
 
+@pytest.mark.parametrize("key,value", [("recrop", 3), ("first_margin", 1.6), ("test_rotations", 4)])
+def test_prediction_settings_do_not_block_a_resume(key, value):
+    saved = {"heatmaps": config_to_dict(Config())["heatmaps"]}
+    assert config_differences(saved, {"heatmaps": {**saved["heatmaps"], key: value}}) == []
+    # A training setting of the same section still does.
+    assert config_differences(saved, {"heatmaps": {**saved["heatmaps"], "sigma": 9.0}}) != []
+
+
 def test_step_drops_inside_the_warm_up_all_apply_at_its_end():
     s = lr_schedule(TrainConfig(epochs=4, lr=1e-3, lr_step_epochs=(0.2, 0.4), lr_factor=0.1, warmup_epochs=1), 10)
     assert [float(s(i)) for i in (5, 10, 39)] == pytest.approx([5e-4, 1e-5, 1e-5])

@@ -67,6 +67,10 @@ class HeatmapConfig:
     # (the box rule of the ground truth), so detector errors in centre and size are corrected
     # by the landmark net itself. 0 is the paper (one pass on the detector's boxes).
     recrop: int = 0
+    # Crop side / larger side of the detector's box in the first pass (None: ``margin``). With
+    # re-crops a looser first crop lets a satellite whose box is too small be seen whole, and
+    # the later passes (at ``margin``) tighten it again.
+    first_margin: float | None = None
     # Points per landmark handed to RANSAC: the decoder's, then the next local maxima of at
     # least candidate_min_ratio of the top peak (jaxpose.heatmaps.peak_candidates). 1 is the
     # paper (one point per landmark).
@@ -81,6 +85,10 @@ class HeatmapConfig:
         for key in ("coord_weight", "recrop"):
             if not getattr(self, key) >= 0:
                 raise JaxposeInputError(f"heatmaps.{key} must be >= 0, got {getattr(self, key)!r}")
+        for key in ("margin", "first_margin"):
+            value = getattr(self, key)
+            if value is not None and not 0 < value < float("inf"):
+                raise JaxposeInputError(f"heatmaps.{key} must be a positive number, got {value!r}")
         if not self.candidates >= 1:
             raise JaxposeInputError(f"heatmaps.candidates must be >= 1, got {self.candidates!r}")
         if self.test_rotations not in (1, 2, 4):
@@ -160,6 +168,6 @@ class DetectorConfig:
 # up2_path: the same maths, up to float rounding).
 RUNTIME_FIELDS = (
     "checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop", "candidates", "candidate_min_ratio",
-    "test_rotations", "test_flips",
+    "first_margin", "test_rotations", "test_flips",
     "conv_path", "up2_path", "cache_mb",
 )

@@ -142,15 +142,18 @@ def config_decoder(hm: HeatmapConfig):
 
 
 def landmark_task(
-    ds: PoseDataset, points: np.ndarray, cfg: Config, truth: Truth, boxes: np.ndarray | None = None
+    ds: PoseDataset, points: np.ndarray, cfg: Config, truth: Truth, boxes: np.ndarray | None = None,
+    margin: float | None = None,
 ) -> Task:
-    """Crops around ``boxes`` (default: the ground-truth boxes), jittered when training."""
+    """Crops around ``boxes`` (default: the ground-truth boxes), jittered when training, of
+    ``margin`` (default: ``heatmaps.margin``) times the box's larger side."""
     size, hm = cfg.heatmaps.input_size, cfg.heatmaps
     boxes = truth.boxes if boxes is None else boxes
+    margin = hm.margin if margin is None else margin
 
     def sample(i: int, rng: np.random.Generator | None) -> dict:
         jitter = CropJitter() if rng is None else sample_jitter(rng, cfg.train.augment)
-        return _crop_sample(ds, truth, i, boxes[i], (size, size), hm.margin, jitter)
+        return _crop_sample(ds, truth, i, boxes[i], (size, size), margin, jitter)
 
     return landmark_training(cfg, len(points), sample, truth)
 
@@ -303,7 +306,8 @@ def predict_landmarks(
     candidates: bool = False,
 ):
     """(uv, confidence, valid) of ``indices`` from crops around ``boxes`` (rows of the whole
-    dataset), then ``cfg.heatmaps.recrop`` passes on the boxes of the previous landmarks.
+    dataset; crops of ``heatmaps.first_margin``), then ``cfg.heatmaps.recrop`` passes on the
+    boxes of the previous landmarks (crops of ``heatmaps.margin``).
     With ``candidates``, the last pass gives ``heatmaps.candidates`` points per landmark
     (uv (n, k, c, 2), confidence (n, k, c); candidate 0 is the decoder's point)."""
     boxes = np.array(boxes, dtype=np.float64, copy=True)
@@ -312,7 +316,8 @@ def predict_landmarks(
         if p:
             found = np.asarray(landmark_boxes(jnp.asarray(uv), ds.camera, cfg.landmarks.margin))
             boxes[indices] = np.where(valid[:, None], found, boxes[indices])
-        task = landmark_task(ds, points, cfg, truth, boxes=boxes)
+        margin = cfg.heatmaps.first_margin if p == 0 else None
+        task = landmark_task(ds, points, cfg, truth, boxes=boxes, margin=margin)
         last = candidates and p == passes - 1
         uv, conf, valid = predict_all(
             task, cfg, variables, indices, cfg.train.batch_size, cfg.train.workers, ensemble, candidates=last
