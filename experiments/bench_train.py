@@ -180,10 +180,11 @@ def train_steps_images_per_s(cfg: Config, conv_paths: list[str], iters: int, rep
 
 def w32_config(cfg: Config) -> Config:
     """The issue's reference case: HRNet-W32 (official topology, 1/4-resolution head), 11
-    landmarks, 256x256, batch 8, eq. (2)'s MSE, Adam."""
+    landmarks, 256x256, batch 8, eq. (2)'s MSE, Adam; with the config's ``model.block_outputs``
+    (same maths; ``--set model.block_outputs=fused`` times XLA's own fusion)."""
     return dataclasses.replace(
         cfg,
-        model=ModelConfig(head="quarter", init="official"),
+        model=ModelConfig(head="quarter", init="official", block_outputs=cfg.model.block_outputs),
         heatmaps=HeatmapConfig(input_size=256, loss="mse", sigma=2.0),
         train=dataclasses.replace(cfg.train, batch_size=8),
     )

@@ -1,5 +1,5 @@
-"""The CPU convolution paths (model.conv_path, model.up2_path): the same maths as XLA's
-convolutions, in the values and in every gradient."""
+"""The CPU convolution paths (model.conv_path, model.up2_path, model.block_outputs): the same
+maths as XLA's convolutions and fusion, in the values and in every gradient."""
 
 import flax.linen as nn
 import jax
@@ -16,9 +16,12 @@ from jaxpose.models.conv import (
     conv_function,
     conv_transpose_up2,
     cpu_conv_general_dilated,
+    stored,
     use_cpu_path,
+    use_stored,
     use_subpixel,
 )
+from jaxpose.models.hrnet import BasicBlock, Bottleneck
 
 DN = ("NHWC", "HWIO", "NHWC")
 
@@ -134,3 +137,69 @@ def test_bad_up2_path_is_an_error_naming_the_field():
         use_subpixel("gpu")
     with pytest.raises(JaxposeInputError, match="up2_path"):
         load_config(None, ["model.up2_path=gpu"])
+
+
+@pytest.mark.parametrize("first", [0.5, np.nan, -np.inf])
+def test_stored_is_the_identity_in_value_and_gradient(first):
+    x = jnp.asarray(np.random.default_rng(2).normal(size=(3, 4, 5))).at[0, 0, 0].set(first)
+    np.testing.assert_array_equal(jax.jit(stored)(x), x)  # NaN and inf pass through unchanged
+    np.testing.assert_array_equal(jax.vmap(stored)(x), x)
+    g = jax.grad(lambda x: jnp.sum(jnp.where(jnp.isfinite(x), jnp.sin(stored(x)), 0.0)))(x)
+    np.testing.assert_array_equal(g, jax.grad(lambda x: jnp.sum(jnp.where(jnp.isfinite(x), jnp.sin(x), 0.0)))(x))
+
+
+def test_stored_survives_xla_simplification():
+    """The reason it exists: in the optimised program the value is a loop's result, which
+    XLA's fusion cannot recompute inside its consumers (an optimization_barrier is gone)."""
+    f = lambda x: jnp.sum(jnp.maximum(stored(x + 1.0), 0.0) * 2.0)  # noqa: E731
+    assert " while(" in jax.jit(f).lower(jnp.ones((4, 8))).compile().as_text()
+    g = lambda x: jnp.sum(jnp.maximum(lax.optimization_barrier(x + 1.0), 0.0) * 2.0)  # noqa: E731
+    assert "opt-barrier" not in jax.jit(g).lower(jnp.ones((4, 8))).compile().as_text()
+
+
+@pytest.mark.parametrize("block", ["basic", "bottleneck"])
+def test_stored_block_outputs_train_the_same(block):
+    """Three residual blocks in train mode, float64: the loss, every parameter gradient and the
+    batch statistics with stored outputs equal XLA's fused ones."""
+    x = jnp.asarray(np.random.default_rng(3).uniform(size=(2, 8, 8, 8)))
+
+    class Chain(nn.Module):
+        outputs: str
+
+        @nn.compact
+        def __call__(self, x, train):
+            for _ in range(3):
+                if block == "basic":
+                    x = BasicBlock(8, dtype=jnp.float64, outputs=self.outputs)(x, train)
+                else:
+                    x = Bottleneck(2, dtype=jnp.float64, outputs=self.outputs)(x, train)
+            return x
+
+    variables = Chain("fused").init(jax.random.key(0), x, train=False)
+    results = []
+    for outputs in ("stored", "fused"):
+        def loss(params, outputs=outputs):
+            out, upd = Chain(outputs).apply({**variables, "params": params}, x, train=True, mutable=["batch_stats"])
+            return jnp.mean(jnp.tanh(out) ** 2), upd["batch_stats"]
+
+        results.append(jax.jit(jax.value_and_grad(loss, has_aux=True))(variables["params"]))
+    for a, b in zip(jax.tree.leaves(results[0]), jax.tree.leaves(results[1])):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("mode, on", [("stored", True), ("fused", False), ("auto", jax.default_backend() == "cpu")])
+def test_block_outputs_setting(mode, on):
+    assert use_stored(mode) is on
+    model = build_hrnet(load_config(None, [f"model.block_outputs={mode}"]).model, 3)
+    assert model.block_outputs == mode
+    # The same parameter tree either way, so checkpoints load under both.
+    shapes = {m: jax.eval_shape(lambda: init_variables(hrnet_small(3, block_outputs=m), (1, 32, 32, 1), seed=0))
+              for m in ("stored", "fused")}
+    assert jax.tree.structure(shapes["stored"]) == jax.tree.structure(shapes["fused"])
+
+
+def test_bad_block_outputs_is_an_error_naming_the_field():
+    with pytest.raises(ValueError, match="block_outputs 'gpu'"):
+        use_stored("gpu")
+    with pytest.raises(JaxposeInputError, match="block_outputs"):
+        load_config(None, ["model.block_outputs=gpu"])

@@ -29,6 +29,7 @@ def build_hrnet(cfg: "ModelConfig", n_out: int) -> HRNet:
         dtype=jnp.dtype(cfg.dtype),
         conv_path=cfg.conv_path,
         up2_path=cfg.up2_path,
+        block_outputs=cfg.block_outputs,
     )
 
 

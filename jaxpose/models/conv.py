@@ -17,6 +17,16 @@ four output phases (each output pixel (2a + r, 2b + s) sums the input pixels a -
 b - 1 .. b + 1 through the kernel taps of parity (r, s)), then a depth-to-space; its value and
 gradients are a few times faster there (head shape, value and both gradients: 45 -> 7 ms).
 The parameters stay the transposed conv's kernel and bias, so checkpoints load either way.
+
+Block outputs (``model.block_outputs``): each residual block ends in relu(x + y), and XLA's
+CPU fusion duplicates such elementwise producers into every fusible consumer instead of
+reading them from memory. Along a branch of residual blocks that nests: the layout copies
+that feed the kernel gradients recompute the whole chain of batch norms, adds and ReLUs from
+the stored conv outputs of every earlier block (in the W32 step, copies reading ~90 conv
+outputs each took 22 of the step's ~38 thread-seconds). ``stored`` ends each block in a
+while loop whose trip count XLA cannot know (it runs no iteration), so the output is one
+buffer that its consumers read; the value and the gradients are the block's own. XLA's
+``optimization_barrier`` does not do this on the CPU: it is removed before fusion.
 """
 
 from __future__ import annotations
@@ -34,6 +44,8 @@ ConvPath = Literal["auto", "xla", "cpu"]
 CONV_PATHS = ("auto", "xla", "cpu")
 Up2Path = Literal["auto", "xla", "subpixel"]
 UP2_PATHS = ("auto", "xla", "subpixel")
+BlockOutputs = Literal["auto", "stored", "fused"]
+BLOCK_OUTPUTS = ("auto", "stored", "fused")
 
 
 def use_cpu_path(path: str) -> bool:
@@ -76,6 +88,44 @@ def cpu_conv_general_dilated(
 def conv_function(path: str):
     """The ``conv_general_dilated`` that ``nn.Conv`` should use on ``path``."""
     return cpu_conv_general_dilated if use_cpu_path(path) else lax.conv_general_dilated
+
+
+def use_stored(mode: str) -> bool:
+    """``stored``: yes; ``fused``: no; ``auto``: when the default backend is the CPU."""
+    if mode not in BLOCK_OUTPUTS:
+        raise ValueError(f"block_outputs {mode!r}: expected one of {list(BLOCK_OUTPUTS)}")
+    return mode == "stored" or (mode == "auto" and jax.default_backend() == "cpu")
+
+
+@jax.custom_vjp
+def stored(x: Array) -> Array:
+    """``x``, written to memory once: the identity, which XLA cannot fuse into its consumers.
+
+    The loop's trip count is 1 if x's first element is NaN, else 0; XLA cannot know it, and
+    its body (multiplying by the iteration count + 1, i.e. by 1) is not loop-invariant, so the
+    loop survives simplification. The result is x either way; the gradient is the identity.
+    """
+    first = x.reshape(-1)[0]
+    trips = (first != first).astype(jnp.int32)
+    _, out = lax.while_loop(lambda c: c[0] < trips, lambda c: (c[0] + 1, c[1] * (c[0] + 1).astype(c[1].dtype)), (jnp.int32(0), x))
+    return out
+
+
+def _stored_fwd(x):
+    return stored(x), None
+
+
+def _stored_bwd(_, g):
+    # The cotangents' chains are short: storing them too measured no faster (W32 step).
+    return (g,)
+
+
+stored.defvjp(_stored_fwd, _stored_bwd)
+
+
+def block_output(mode: str, x: Array) -> Array:
+    """A residual block's output, ``stored`` where ``mode`` says so (see the module docstring)."""
+    return stored(x) if use_stored(mode) else x
 
 
 def use_subpixel(path: str) -> bool:

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from jaxpose.models.conv import ConvPath, ConvTranspose, Up2Path, conv_function
+from jaxpose.models.conv import BlockOutputs, ConvPath, ConvTranspose, Up2Path, block_output, conv_function
 
 BN_MOMENTUM = 0.9
 BN_EPSILON = 1e-5
@@ -73,6 +73,7 @@ class BasicBlock(nn.Module):
     features: int
     dtype: jnp.dtype = jnp.float32
     conv_path: ConvPath = "xla"
+    outputs: BlockOutputs = "auto"
 
     @nn.compact
     def __call__(self, x, train: bool):
@@ -80,13 +81,14 @@ class BasicBlock(nn.Module):
         y = ConvBN(self.features, relu=False, dtype=self.dtype, conv_path=self.conv_path)(y, train)
         if x.shape[-1] != self.features:
             x = ConvBN(self.features, kernel=1, relu=False, dtype=self.dtype, conv_path=self.conv_path)(x, train)
-        return nn.relu(x + y)
+        return block_output(self.outputs, nn.relu(x + y))
 
 
 class Bottleneck(nn.Module):
     planes: int
     dtype: jnp.dtype = jnp.float32
     conv_path: ConvPath = "xla"
+    outputs: BlockOutputs = "auto"
 
     @nn.compact
     def __call__(self, x, train: bool):
@@ -96,7 +98,7 @@ class Bottleneck(nn.Module):
         y = ConvBN(out, kernel=1, relu=False, dtype=self.dtype, conv_path=self.conv_path)(y, train)
         if x.shape[-1] != out:
             x = ConvBN(out, kernel=1, relu=False, dtype=self.dtype, conv_path=self.conv_path)(x, train)
-        return nn.relu(x + y)
+        return block_output(self.outputs, nn.relu(x + y))
 
 
 def upsample_nearest(x: Float[Array, "b h w c"], factor: int) -> Float[Array, "b hf wf c"]:
@@ -111,17 +113,19 @@ class HRModule(nn.Module):
     multi_scale_output: bool = True
     dtype: jnp.dtype = jnp.float32
     conv_path: ConvPath = "xla"
+    outputs: BlockOutputs = "auto"
 
     @nn.compact
     def __call__(self, xs: list, train: bool) -> list:
         xs = list(xs)
         for i, c in enumerate(self.channels):
             for _ in range(self.blocks):
-                xs[i] = BasicBlock(c, dtype=self.dtype, conv_path=self.conv_path)(xs[i], train)
+                xs[i] = BasicBlock(c, dtype=self.dtype, conv_path=self.conv_path, outputs=self.outputs)(xs[i], train)
         if len(xs) == 1:
             return xs
         n_out = len(xs) if self.multi_scale_output else 1
-        return [nn.relu(sum(self._fused(xs, i, j, train) for j in range(len(xs)))) for i in range(n_out)]
+        return [block_output(self.outputs, nn.relu(sum(self._fused(xs, i, j, train) for j in range(len(xs)))))
+                for i in range(n_out)]
 
     def _fused(self, xs: list, i: int, j: int, train: bool):
         """Branch j brought to branch i's resolution and channels."""
@@ -167,6 +171,8 @@ class HRNet(nn.Module):
     conv_path: ConvPath = "xla"
     # The head's transposed convs as stride-1 convs (jaxpose.models.conv); see ModelConfig.up2_path.
     up2_path: Up2Path = "auto"
+    # Residual blocks' outputs written to memory once (jaxpose.models.conv); see ModelConfig.block_outputs.
+    block_outputs: BlockOutputs = "auto"
 
     @nn.compact
     def __call__(self, x: Float[Array, "b h w c"], train: bool = False) -> Float[Array, "b ho wo k"]:
@@ -178,7 +184,7 @@ class HRNet(nn.Module):
         x = ConvBN(self.stem_channels, stride=2, dtype=self.dtype, conv_path=self.conv_path)(x, train)
         x = ConvBN(self.stem_channels, stride=2, dtype=self.dtype, conv_path=self.conv_path)(x, train)
         for _ in range(self.stage1_blocks):
-            x = Bottleneck(self.stage1_planes, dtype=self.dtype, conv_path=self.conv_path)(x, train)
+            x = Bottleneck(self.stage1_planes, dtype=self.dtype, conv_path=self.conv_path, outputs=self.block_outputs)(x, train)
         xs = [x]
         n_stages = len(self.stage_modules)
         for s, (modules, blocks) in enumerate(zip(self.stage_modules, self.stage_blocks)):
@@ -186,7 +192,10 @@ class HRNet(nn.Module):
             xs = self._transition(xs, channels, train)
             for m in range(modules):
                 last = s == n_stages - 1 and m == modules - 1 and self.head != "concat"
-                xs = HRModule(channels, blocks, multi_scale_output=not last, dtype=self.dtype, conv_path=self.conv_path)(xs, train)
+                xs = HRModule(
+                    channels, blocks, multi_scale_output=not last, dtype=self.dtype, conv_path=self.conv_path,
+                    outputs=self.block_outputs,
+                )(xs, train)
         y = xs[0]
         if self.head == "concat":
             y = jnp.concatenate([y] + [upsample_nearest(x, 2**i) for i, x in enumerate(xs) if i], axis=-1)

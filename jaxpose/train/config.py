@@ -36,6 +36,11 @@ class ModelConfig:
     # quick landmark net's head 45 -> 7 ms a step on this CPU, jaxpose.models.conv); xla: XLA's
     # input-dilated conv; auto: subpixel on the CPU backend, xla elsewhere.
     up2_path: Literal["auto", "xla", "subpixel"] = "auto"
+    # Residual blocks' outputs: stored writes each to memory once, where XLA's CPU fusion would
+    # recompute the chain of earlier blocks' batch norms, adds and ReLUs in every consumer (the
+    # same maths; W32 train step 0.63 -> 1.56 images/s, the quick detector's 31 -> 36,
+    # jaxpose.models.conv); fused: XLA's choice; auto: stored on the CPU backend, fused elsewhere.
+    block_outputs: Literal["auto", "stored", "fused"] = "auto"
 
     def __post_init__(self):
         if not self.stem_channels >= 1:
@@ -165,9 +170,9 @@ class DetectorConfig:
 
 
 # Changing these between a run and its resume does not change the trained weights (conv_path,
-# up2_path: the same maths, up to float rounding).
+# up2_path, block_outputs: the same maths, up to float rounding).
 RUNTIME_FIELDS = (
     "checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop", "candidates", "candidate_min_ratio",
     "first_margin", "test_rotations", "test_flips",
-    "conv_path", "up2_path", "cache_mb",
+    "conv_path", "up2_path", "block_outputs", "cache_mb",
 )
