@@ -68,7 +68,8 @@ heatmaps:
   # covers part of it is then seen whole, and the two re-crops tighten the crop again. The nets
   # of runs/s32e12_f1, runs/s32e12_f2, runs/new_f3 (folds 1-3): mean S after SA-LMPE 0.273 ->
   # 0.242, 0.265 -> 0.255, 0.278 -> 0.261; images with S_T > 1: 9 -> 2, 8 -> 7, 5 -> 5 (fold 1
-  # at 1.44: 0.263, at 1.75: 0.259, at 2.07: 0.433). (docs/results.md: "2026-12-17 09:15")
+  # at 1.44: 0.263, at 1.75: 0.259, at 2.07: 0.433); fold 1 from scratch at 6f29712: 0.301 ->
+  # 0.279. (docs/results.md: "2026-12-17 09:15", "10:45")
   first_margin: 1.6
   # Three points per landmark for RANSAC (the decoder's, then lesser peaks of >= 0.1 of the top):
   # fold 1, mean S after SA-LMPE 0.711 with one, 0.667 with three, 0.656 with five (confidence
