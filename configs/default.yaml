@@ -36,6 +36,7 @@ model:
   dtype: float32
   conv_path: xla
   up2_path: auto
+  block_outputs: auto
 heatmaps:
   input_size: 768
   margin: 1.25
@@ -47,6 +48,7 @@ heatmaps:
   dark_blur_sigma: 2.0
   coord_weight: 0.0
   recrop: 0
+  first_margin: null
   candidates: 1
   candidate_min_ratio: 0.1
   test_rotations: 1
@@ -71,6 +73,7 @@ detector:
     dtype: float32
     conv_path: xla
     up2_path: auto
+    block_outputs: auto
   train:
     seed: 0
     fold: 1

@@ -39,3 +39,22 @@ compilation.enable_cache(os.environ[_SHARED])
 def pytest_sessionfinish(session, exitstatus):
     if _OWNER:
         shutil.rmtree(os.environ[_SHARED], ignore_errors=True)
+
+
+import pytest  # noqa: E402
+
+from jaxpose.models import conv  # noqa: E402
+
+_use_stored = conv.use_stored
+
+
+@pytest.fixture(autouse=True)
+def _tiny_nets_fuse_block_outputs(request, monkeypatch):
+    """In-process tests run ``model.block_outputs: auto`` as XLA's fusion: the stored outputs'
+    loops add compile time to every tiny net and gain nothing at these sizes (the whole suite
+    294 s stored against 267 s fused, back to back, 2 cores). tests/test_models_conv.py checks
+    the stored path itself against the fused one (values, gradients, batch statistics), and
+    the tests that run commands in subprocesses (test_distributed, ...) run the real default."""
+    if request.module.__name__.endswith("test_models_conv"):
+        return
+    monkeypatch.setattr(conv, "use_stored", lambda mode: mode == "stored")
