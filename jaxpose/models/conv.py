@@ -23,7 +23,7 @@ CPU fusion duplicates such elementwise producers into every fusible consumer ins
 reading them from memory. Along a branch of residual blocks that nests: the layout copies
 that feed the kernel gradients recompute the whole chain of batch norms, adds and ReLUs from
 the stored conv outputs of every earlier block (in the W32 step, copies reading ~90 conv
-outputs each took 22 of the step's ~38 thread-seconds). ``stored`` ends each block in a
+outputs each took 22 of 40 thread-seconds over two steps). ``stored`` ends each block in a
 while loop whose trip count XLA cannot know (it runs no iteration), so the output is one
 buffer that its consumers read; the value and the gradients are the block's own. XLA's
 ``optimization_barrier`` does not do this on the CPU: it is removed before fusion.
@@ -107,7 +107,12 @@ def stored(x: Array) -> Array:
     """
     first = x.reshape(-1)[0]
     trips = (first != first).astype(jnp.int32)
-    _, out = lax.while_loop(lambda c: c[0] < trips, lambda c: (c[0] + 1, c[1] * (c[0] + 1).astype(c[1].dtype)), (jnp.int32(0), x))
+
+    def body(carry):
+        i, y = carry
+        return i + 1, y * (i + 1).astype(y.dtype)
+
+    _, out = lax.while_loop(lambda carry: carry[0] < trips, body, (jnp.int32(0), x))
     return out
 
 

@@ -38,8 +38,9 @@ class ModelConfig:
     up2_path: Literal["auto", "xla", "subpixel"] = "auto"
     # Residual blocks' outputs: stored writes each to memory once, where XLA's CPU fusion would
     # recompute the chain of earlier blocks' batch norms, adds and ReLUs in every consumer (the
-    # same maths; W32 train step 0.63 -> 1.56 images/s, the quick detector's 31 -> 36,
-    # jaxpose.models.conv); fused: XLA's choice; auto: stored on the CPU backend, fused elsewhere.
+    # same maths; bench_train --against-torch: W32 train step 0.69 -> 1.46 images/s, the quick
+    # detector's 31.0 -> 34.1, docs/results.md "2026-12-17 10:15"; jaxpose.models.conv); fused:
+    # XLA's choice; auto: stored on the CPU backend, fused elsewhere.
     block_outputs: Literal["auto", "stored", "fused"] = "auto"
 
     def __post_init__(self):
