@@ -194,10 +194,9 @@ def test_recrop_predicts_again_around_the_box_of_the_previous_landmarks(tiny, fi
         margin = (first_margin or cfg.heatmaps.margin) if p == 0 else cfg.heatmaps.margin
         passed = landmark_task(ds, TANGO_LANDMARKS, cfg, truth, boxes=expected_boxes, margin=margin)
         expected = predict_all(passed, cfg, variables, idx, 4, 1)
+        expected_boxes = np.asarray(landmark_boxes(jnp.asarray(expected[0]), ds.camera, cfg.landmarks.margin))
         if p == 0:
-            first_boxes = expected_boxes = np.asarray(
-                landmark_boxes(jnp.asarray(expected[0]), ds.camera, cfg.landmarks.margin)
-            )
+            first_boxes = expected_boxes
     np.testing.assert_allclose(uv, expected[0], atol=1e-6)
     np.testing.assert_allclose(conf, expected[1], atol=1e-6)
     assert valid.all() and np.all(np.isfinite(uv))
