@@ -10,6 +10,8 @@ import os
 import shutil
 import tempfile
 
+import pytest
+
 # XLA's CPU backend without LLVM's optimisation passes: the suite's time is mostly compiling
 # programs that then run a few times on tiny shapes (4 min 20 s against 6 min 30 s, the same
 # tests passing; docs/results.md, "2026-12-17 01:08"). JAXPOSE_TEST_XLA_OPT=default runs the
@@ -23,6 +25,7 @@ if os.environ.get("JAXPOSE_TEST_XLA_OPT") != "default" and "--xla_backend_optimi
 import jax  # noqa: E402
 
 from jaxpose import compilation
+from jaxpose.models import conv
 
 jax.config.update("jax_enable_x64", True)
 
@@ -41,10 +44,6 @@ def pytest_sessionfinish(session, exitstatus):
         shutil.rmtree(os.environ[_SHARED], ignore_errors=True)
 
 
-import pytest  # noqa: E402
-
-from jaxpose.models import conv  # noqa: E402
-
 _use_stored = conv.use_stored
 
 
@@ -54,7 +53,8 @@ def _tiny_nets_fuse_block_outputs(request, monkeypatch):
     loops add compile time to every tiny net and gain nothing at these sizes (the whole suite
     294 s stored against 267 s fused, back to back, 2 cores). tests/test_models_conv.py checks
     the stored path itself against the fused one (values, gradients, batch statistics), and
-    the tests that run commands in subprocesses (test_distributed, ...) run the real default."""
+    the tests that run commands in subprocesses (test_distributed, ...) run the real default.
+    An unknown mode is still an error."""
     if request.module.__name__.endswith("test_models_conv"):
         return
-    monkeypatch.setattr(conv, "use_stored", lambda mode: mode == "stored")
+    monkeypatch.setattr(conv, "use_stored", lambda mode: _use_stored(mode) and mode == "stored")
