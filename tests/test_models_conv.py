@@ -170,9 +170,9 @@ def test_stored_block_outputs_train_the_same(block):
         def __call__(self, x, train):
             for _ in range(3):
                 if block == "basic":
-                    x = BasicBlock(8, dtype=jnp.float64, outputs=self.outputs)(x, train)
+                    x = BasicBlock(8, dtype=jnp.float64, block_outputs=self.outputs)(x, train)
                 else:
-                    x = Bottleneck(2, dtype=jnp.float64, outputs=self.outputs)(x, train)
+                    x = Bottleneck(2, dtype=jnp.float64, block_outputs=self.outputs)(x, train)
             return x
 
     variables = Chain("fused").init(jax.random.key(0), x, train=False)

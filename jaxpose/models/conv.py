@@ -48,11 +48,17 @@ BlockOutputs = Literal["auto", "stored", "fused"]
 BLOCK_OUTPUTS = ("auto", "stored", "fused")
 
 
+def _cpu_choice(field: str, value: str, choices: tuple[str, ...], cpu_value: str) -> bool:
+    """Whether ``value`` of the setting ``field`` selects the CPU formulation: ``cpu_value``
+    does, ``auto`` does on the CPU backend; a value not in ``choices`` is a ValueError."""
+    if value not in choices:
+        raise ValueError(f"{field} {value!r}: expected one of {list(choices)}")
+    return value == cpu_value or (value == "auto" and jax.default_backend() == "cpu")
+
+
 def use_cpu_path(path: str) -> bool:
     """``cpu``: yes; ``xla``: no; ``auto``: when the default backend is the CPU."""
-    if path not in CONV_PATHS:
-        raise ValueError(f"conv_path {path!r}: expected one of {list(CONV_PATHS)}")
-    return path == "cpu" or (path == "auto" and jax.default_backend() == "cpu")
+    return _cpu_choice("conv_path", path, CONV_PATHS, "cpu")
 
 
 def _trivial(values) -> bool:
@@ -92,9 +98,7 @@ def conv_function(path: str):
 
 def use_stored(mode: str) -> bool:
     """``stored``: yes; ``fused``: no; ``auto``: when the default backend is the CPU."""
-    if mode not in BLOCK_OUTPUTS:
-        raise ValueError(f"block_outputs {mode!r}: expected one of {list(BLOCK_OUTPUTS)}")
-    return mode == "stored" or (mode == "auto" and jax.default_backend() == "cpu")
+    return _cpu_choice("block_outputs", mode, BLOCK_OUTPUTS, "stored")
 
 
 @jax.custom_vjp
@@ -135,9 +139,7 @@ def block_output(mode: str, x: Array) -> Array:
 
 def use_subpixel(path: str) -> bool:
     """``subpixel``: yes; ``xla``: no; ``auto``: when the default backend is the CPU."""
-    if path not in UP2_PATHS:
-        raise ValueError(f"up2_path {path!r}: expected one of {list(UP2_PATHS)}")
-    return path == "subpixel" or (path == "auto" and jax.default_backend() == "cpu")
+    return _cpu_choice("up2_path", path, UP2_PATHS, "subpixel")
 
 
 def up2_padding(kernel: int) -> tuple[int, int]:

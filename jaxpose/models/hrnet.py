@@ -73,7 +73,7 @@ class BasicBlock(nn.Module):
     features: int
     dtype: jnp.dtype = jnp.float32
     conv_path: ConvPath = "xla"
-    outputs: BlockOutputs = "auto"
+    block_outputs: BlockOutputs = "auto"
 
     @nn.compact
     def __call__(self, x, train: bool):
@@ -81,14 +81,14 @@ class BasicBlock(nn.Module):
         y = ConvBN(self.features, relu=False, dtype=self.dtype, conv_path=self.conv_path)(y, train)
         if x.shape[-1] != self.features:
             x = ConvBN(self.features, kernel=1, relu=False, dtype=self.dtype, conv_path=self.conv_path)(x, train)
-        return block_output(self.outputs, nn.relu(x + y))
+        return block_output(self.block_outputs, nn.relu(x + y))
 
 
 class Bottleneck(nn.Module):
     planes: int
     dtype: jnp.dtype = jnp.float32
     conv_path: ConvPath = "xla"
-    outputs: BlockOutputs = "auto"
+    block_outputs: BlockOutputs = "auto"
 
     @nn.compact
     def __call__(self, x, train: bool):
@@ -98,7 +98,7 @@ class Bottleneck(nn.Module):
         y = ConvBN(out, kernel=1, relu=False, dtype=self.dtype, conv_path=self.conv_path)(y, train)
         if x.shape[-1] != out:
             x = ConvBN(out, kernel=1, relu=False, dtype=self.dtype, conv_path=self.conv_path)(x, train)
-        return block_output(self.outputs, nn.relu(x + y))
+        return block_output(self.block_outputs, nn.relu(x + y))
 
 
 def upsample_nearest(x: Float[Array, "b h w c"], factor: int) -> Float[Array, "b hf wf c"]:
@@ -113,18 +113,19 @@ class HRModule(nn.Module):
     multi_scale_output: bool = True
     dtype: jnp.dtype = jnp.float32
     conv_path: ConvPath = "xla"
-    outputs: BlockOutputs = "auto"
+    block_outputs: BlockOutputs = "auto"
 
     @nn.compact
     def __call__(self, xs: list, train: bool) -> list:
         xs = list(xs)
         for i, c in enumerate(self.channels):
             for _ in range(self.blocks):
-                xs[i] = BasicBlock(c, dtype=self.dtype, conv_path=self.conv_path, outputs=self.outputs)(xs[i], train)
+                block = BasicBlock(c, dtype=self.dtype, conv_path=self.conv_path, block_outputs=self.block_outputs)
+                xs[i] = block(xs[i], train)
         if len(xs) == 1:
             return xs
         n_out = len(xs) if self.multi_scale_output else 1
-        return [block_output(self.outputs, nn.relu(sum(self._fused(xs, i, j, train) for j in range(len(xs)))))
+        return [block_output(self.block_outputs, nn.relu(sum(self._fused(xs, i, j, train) for j in range(len(xs)))))
                 for i in range(n_out)]
 
     def _fused(self, xs: list, i: int, j: int, train: bool):
@@ -184,7 +185,8 @@ class HRNet(nn.Module):
         x = ConvBN(self.stem_channels, stride=2, dtype=self.dtype, conv_path=self.conv_path)(x, train)
         x = ConvBN(self.stem_channels, stride=2, dtype=self.dtype, conv_path=self.conv_path)(x, train)
         for _ in range(self.stage1_blocks):
-            x = Bottleneck(self.stage1_planes, dtype=self.dtype, conv_path=self.conv_path, outputs=self.block_outputs)(x, train)
+            block = Bottleneck(self.stage1_planes, dtype=self.dtype, conv_path=self.conv_path, block_outputs=self.block_outputs)
+            x = block(x, train)
         xs = [x]
         n_stages = len(self.stage_modules)
         for s, (modules, blocks) in enumerate(zip(self.stage_modules, self.stage_blocks)):
@@ -194,7 +196,7 @@ class HRNet(nn.Module):
                 last = s == n_stages - 1 and m == modules - 1 and self.head != "concat"
                 xs = HRModule(
                     channels, blocks, multi_scale_output=not last, dtype=self.dtype, conv_path=self.conv_path,
-                    outputs=self.block_outputs,
+                    block_outputs=self.block_outputs,
                 )(xs, train)
         y = xs[0]
         if self.head == "concat":
