@@ -49,6 +49,7 @@ heatmaps:
   coord_weight: 0.0
   recrop: 0
   first_margin: null
+  recrop_margin: null
   candidates: 1
   candidate_min_ratio: 0.1
   test_rotations: 1

@@ -98,10 +98,13 @@ class Run:
 
     def landmarks(self, cfg: Config, variables: dict, indices: np.ndarray, boxes: np.ndarray):
         """(uv, confidence, valid) of ``indices`` from crops around ``boxes`` (the detector's),
-        as cv_fold predicts them (with its ``heatmaps.recrop`` passes)."""
+        as cv_fold predicts them (with its ``heatmaps.recrop`` passes); one point per landmark,
+        so with several chains of passes (``heatmaps.first_margin`` a list) only the first's."""
         all_boxes = np.array(self.truth.boxes, copy=True)
         all_boxes[indices] = boxes
-        return predict_landmarks(self.ds, self.points, cfg, self.truth, variables, indices, all_boxes)
+        first = dataclasses.replace(cfg.heatmaps, first_margin=cfg.heatmaps.chain_margins[0])
+        return predict_landmarks(self.ds, self.points, dataclasses.replace(cfg, heatmaps=first), self.truth, variables,
+                                 indices, all_boxes)
 
 
 def open_run(run_dir: Path) -> Run:

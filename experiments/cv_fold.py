@@ -203,7 +203,7 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
     state = trained() if trained is not None else train_landmark_net(cfg, ds, points, truth, train_idx, run_dir, progress)
     boxes = np.array(truth.boxes, copy=True)
     boxes[held] = np.where(box_valid[:, None], held_boxes, truth.boxes[held])
-    candidates = cfg.heatmaps.candidates > 1
+    candidates = cfg.heatmaps.points_per_landmark > 1
     uv, conf, valid = predict_landmarks(ds, points, cfg, truth, state.variables, held, boxes, candidates=candidates)
     valid &= box_valid
     # uv / confidence: the decoder's point per landmark; with candidates, all of them too.

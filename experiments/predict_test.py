@@ -82,7 +82,7 @@ def predict_split(cfg: Config, ds, points, det_vars, lm_vars) -> dict:
     det = cfg.detector.train
     boxes, _, box_ok = predict_all(detector_task(ds, cfg, blank), cfg, det_vars, idx, det.batch_size, det.workers, True)
     uv, conf, ok = predict_landmarks(ds, points, cfg, dataclasses.replace(blank, boxes=boxes), lm_vars, idx, boxes, True,
-                                     candidates=cfg.heatmaps.candidates > 1)
+                                     candidates=cfg.heatmaps.points_per_landmark > 1)
     # As in the cv_fold run: RANSAC on the candidates within the boxes' depth range, then
     # SA-LMPE on the points RANSAC chose, within the same range.
     init, chosen_conf, depth = cv_fold.initial_poses(cfg, ds.camera, points, uv, conf, boxes)

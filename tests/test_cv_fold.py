@@ -21,7 +21,8 @@ def tiny_args(tmp_path, root):
                 f"data: {{root: {root}, n_folds: 6}}",
                 "synthetic: {n: 40, seed: 2, scale: 0.1}",
                 f"model: {TINY_NET}",
-                "heatmaps: {input_size: 64, candidates: 2}",
+                # Two chains of passes (one re-crop each): RANSAC gets 2 x 2 candidates per landmark.
+                "heatmaps: {input_size: 64, candidates: 2, recrop: 1, first_margin: [1.4, 1.15], recrop_margin: 1.0}",
                 f"train: {TINY_TRAIN}",
                 f"detector: {{input_size: 64, input_height: 32, loss: softmax_kl, model: {TINY_NET}, train: {TINY_TRAIN}}}",
                 "pose: {max_lm_steps: 3}",
@@ -71,6 +72,9 @@ def test_resumes_at_the_stage_it_reached(killed_then_resumed, capsys):
     assert sorted(p.stat().st_mtime_ns for p in (tmp / "run" / "detector").rglob("*") if p.is_file()) == ckpt_files
     metrics = json.loads(out.strip().splitlines()[-1])
     assert metrics == json.loads((tmp / "run" / "metrics.json").read_text())
+    with np.load(tmp / "run" / "landmarks_pred.npz") as f:
+        assert f["candidates_uv"].shape[2:] == (4, 2)
+        np.testing.assert_array_equal(f["uv"], f["candidates_uv"][:, :, 0])
 
 
 def test_metrics_report_and_figures(killed_then_resumed):

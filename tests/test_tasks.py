@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxpose.config import Config, DataConfig
+from jaxpose.config import Config, DataConfig, load_config
 from jaxpose.data import open_split
 from jaxpose.data.synthetic import write_dataset
 from jaxpose.data.tango import TANGO_LANDMARKS
@@ -178,11 +178,11 @@ def test_test_views_must_form_a_group():
         DetectorConfig(test_flips=3)
 
 
-@pytest.mark.parametrize("first_margin", [None, 1.6])
-def test_recrop_predicts_again_around_the_box_of_the_previous_landmarks(tiny, first_margin):
+@pytest.mark.parametrize("first_margin,recrop_margin", [(None, None), (1.6, None), (1.6, 1.0)])
+def test_recrop_predicts_again_around_the_box_of_the_previous_landmarks(tiny, first_margin, recrop_margin):
     cfg, ds, truth = tiny
     recrop = 1  # covers the first pass too
-    cfg = _with_heatmaps(cfg, recrop=recrop, first_margin=first_margin)
+    cfg = _with_heatmaps(cfg, recrop=recrop, first_margin=first_margin, recrop_margin=recrop_margin)
     task = landmark_task(ds, TANGO_LANDMARKS, cfg, truth)
     variables = init_variables(task.model, (1, 64, 64, 1), seed=0, scheme="he")
     idx = np.arange(len(ds))
@@ -191,7 +191,7 @@ def test_recrop_predicts_again_around_the_box_of_the_previous_landmarks(tiny, fi
     uv, conf, valid = predict_landmarks(ds, TANGO_LANDMARKS, cfg, truth, variables, idx, boxes)
     expected_boxes = boxes
     for p in range(1 + recrop):
-        margin = (first_margin or cfg.heatmaps.margin) if p == 0 else cfg.heatmaps.margin
+        margin = (first_margin or cfg.heatmaps.margin) if p == 0 else (recrop_margin or cfg.heatmaps.margin)
         passed = landmark_task(ds, TANGO_LANDMARKS, cfg, truth, boxes=expected_boxes, margin=margin)
         expected = predict_all(passed, cfg, variables, idx, 4, 1)
         expected_boxes = np.asarray(landmark_boxes(jnp.asarray(expected[0]), ds.camera, cfg.landmarks.margin))
@@ -208,10 +208,40 @@ def test_recrop_predicts_again_around_the_box_of_the_previous_landmarks(tiny, fi
         assert not np.allclose(first_boxes, np.asarray(plain_boxes), atol=1e-3)
 
 
-@pytest.mark.parametrize("key,value", [("margin", 0.0), ("first_margin", -1.0), ("first_margin", float("nan"))])
+def test_chains_of_passes_give_their_candidates_side_by_side(tiny):
+    cfg, ds, truth = tiny
+    cfg = _with_heatmaps(cfg, recrop=1, candidates=2, first_margin=(1.6, 1.15), recrop_margin=1.05)
+    assert cfg.heatmaps.points_per_landmark == 4
+    task = landmark_task(ds, TANGO_LANDMARKS, cfg, truth)
+    variables = init_variables(task.model, (1, 64, 64, 1), seed=0, scheme="he")
+    idx = np.arange(len(ds))
+    boxes = truth.boxes + np.array([6.0, -4.0, 6.0, -4.0])
+    uv, conf, valid = predict_landmarks(ds, TANGO_LANDMARKS, cfg, truth, variables, idx, boxes, candidates=True)
+    assert uv.shape == (len(ds), len(TANGO_LANDMARKS), 4, 2) and conf.shape == uv.shape[:3]
+    # Each chain as a run of its own margin alone.
+    for chain, margin in enumerate((1.6, 1.15)):
+        alone = predict_landmarks(ds, TANGO_LANDMARKS, _with_heatmaps(cfg, first_margin=margin), truth, variables, idx,
+                                  boxes, candidates=True)
+        np.testing.assert_array_equal(uv[:, :, 2 * chain:2 * chain + 2], alone[0])
+        np.testing.assert_array_equal(conf[:, :, 2 * chain:2 * chain + 2], alone[1])
+    assert not np.allclose(uv[:, :, 0], uv[:, :, 2], atol=1e-3)
+    with pytest.raises(JaxposeInputError, match=r"first_margin \[1.6, 1.15\].*as candidates"):
+        predict_landmarks(ds, TANGO_LANDMARKS, cfg, truth, variables, idx, boxes)
+
+
+@pytest.mark.parametrize("key,value", [("margin", 0.0), ("first_margin", -1.0), ("first_margin", float("nan")),
+                                       ("first_margin", (1.6, 0.0)), ("recrop_margin", -1.0)])
 def test_crop_margins_must_be_positive(key, value):
     with pytest.raises(JaxposeInputError, match=f"heatmaps.{key} must be a positive number"):
         HeatmapConfig(**{key: value})
+
+
+def test_first_margin_reads_a_number_or_a_list():
+    assert load_config(None, ["heatmaps.first_margin=1.6"]).heatmaps.chain_margins == (1.6,)
+    assert load_config(None, ["heatmaps.first_margin=[1.6, 1.15]"]).heatmaps.chain_margins == (1.6, 1.15)
+    assert load_config(None, ["heatmaps.margin=1.2"]).heatmaps.chain_margins == (1.2,)
+    with pytest.raises(JaxposeInputError, match="empty list runs no pass"):
+        load_config(None, ["heatmaps.first_margin=[]"])
 
 
 def test_rectangular_detector_window_letterboxes_the_image_at_its_aspect(tiny):

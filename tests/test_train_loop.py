@@ -194,7 +194,8 @@ def test_a_field_added_since_the_checkpoint_at_its_default_is_no_difference():
     assert config_differences(older, changed) == ["train.warmup_epochs: checkpoint has '<absent>', this run has 2.0"]
 
 
-@pytest.mark.parametrize("key,value", [("recrop", 3), ("first_margin", 1.6), ("test_rotations", 4)])
+@pytest.mark.parametrize("key,value", [("recrop", 3), ("first_margin", 1.6), ("first_margin", [1.6, 1.15]),
+                                       ("recrop_margin", 1.0), ("test_rotations", 4)])
 def test_prediction_settings_do_not_block_a_resume(key, value):
     saved = {"heatmaps": config_to_dict(Config())["heatmaps"]}
     assert config_differences(saved, {"heatmaps": {**saved["heatmaps"], key: value}}) == []

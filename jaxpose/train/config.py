@@ -75,8 +75,13 @@ class HeatmapConfig:
     recrop: int = 0
     # Crop side / larger side of the detector's box in the first pass (None: ``margin``). With
     # re-crops a looser first crop lets a satellite whose box is too small be seen whole, and
-    # the later passes (at ``margin``) tighten it again.
-    first_margin: float | None = None
+    # the later passes (at ``recrop_margin``) tighten it again. A list runs one chain of passes
+    # per value, and RANSAC gets the candidates of every chain: the chains see the satellite
+    # at other scales, so their errors differ.
+    first_margin: float | tuple[float, ...] | None = None
+    # Crop side / larger side of the previous landmarks' box in the re-crop passes (None:
+    # ``margin``, the training crops' margin).
+    recrop_margin: float | None = None
     # Points per landmark handed to RANSAC: the decoder's, then the next local maxima of at
     # least candidate_min_ratio of the top peak (jaxpose.heatmaps.peak_candidates). 1 is the
     # paper (one point per landmark).
@@ -91,16 +96,31 @@ class HeatmapConfig:
         for key in ("coord_weight", "recrop"):
             if not getattr(self, key) >= 0:
                 raise JaxposeInputError(f"heatmaps.{key} must be >= 0, got {getattr(self, key)!r}")
-        for key in ("margin", "first_margin"):
+        if self.first_margin == ():
+            raise JaxposeInputError("heatmaps.first_margin: an empty list runs no pass; give a number, a list or null")
+        for key in ("margin", "first_margin", "recrop_margin"):
             value = getattr(self, key)
-            if value is not None and not 0 < value < float("inf"):
-                raise JaxposeInputError(f"heatmaps.{key} must be a positive number, got {value!r}")
+            for v in value if isinstance(value, tuple) else (value,):
+                if v is not None and not 0 < v < float("inf"):
+                    raise JaxposeInputError(f"heatmaps.{key} must be a positive number, got {value!r}")
         if not self.candidates >= 1:
             raise JaxposeInputError(f"heatmaps.candidates must be >= 1, got {self.candidates!r}")
         if self.test_rotations not in (1, 2, 4):
             raise JaxposeInputError(f"heatmaps.test_rotations must be 1, 2 or 4, got {self.test_rotations!r}")
         if not 0 < self.candidate_min_ratio <= 1:
             raise JaxposeInputError(f"heatmaps.candidate_min_ratio must be in (0, 1], got {self.candidate_min_ratio!r}")
+
+    @property
+    def chain_margins(self) -> tuple[float, ...]:
+        """The first pass's margin of each chain of prediction passes (``first_margin``)."""
+        if self.first_margin is None:
+            return (self.margin,)
+        return self.first_margin if isinstance(self.first_margin, tuple) else (self.first_margin,)
+
+    @property
+    def points_per_landmark(self) -> int:
+        """How many points per landmark the prediction hands to RANSAC: ``candidates`` per chain."""
+        return self.candidates * len(self.chain_margins)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -174,6 +194,6 @@ class DetectorConfig:
 # up2_path, block_outputs: the same maths, up to float rounding).
 RUNTIME_FIELDS = (
     "checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop", "candidates", "candidate_min_ratio",
-    "first_margin", "test_rotations", "test_flips",
+    "first_margin", "recrop_margin", "test_rotations", "test_flips",
     "conv_path", "up2_path", "block_outputs", "cache_mb",
 )

@@ -305,18 +305,38 @@ def predict_landmarks(
     ensemble: bool = False,
     candidates: bool = False,
 ):
-    """(uv, confidence, valid) of ``indices`` from crops around ``boxes`` (rows of the whole
-    dataset; crops of ``heatmaps.first_margin``), then ``cfg.heatmaps.recrop`` passes on the
-    boxes of the previous landmarks (crops of ``heatmaps.margin``).
-    With ``candidates``, the last pass gives ``heatmaps.candidates`` points per landmark
-    (uv (n, k, c, 2), confidence (n, k, c); candidate 0 is the decoder's point)."""
+    """(uv, confidence, valid) of ``indices``. Each chain of passes (one per value of
+    ``heatmaps.first_margin``) crops that margin around ``boxes`` (rows of the whole dataset),
+    then runs ``heatmaps.recrop`` passes on the boxes of the previous pass's landmarks (crops of
+    ``heatmaps.recrop_margin``).
+    With ``candidates``, the last pass of each chain gives ``heatmaps.candidates`` points per
+    landmark, the chains' side by side (uv (n, k, points_per_landmark, 2), confidence (n, k,
+    points_per_landmark); candidate 0 is the first chain's decoder point). Without, one point
+    per landmark, which needs a single chain."""
+    chains = cfg.heatmaps.chain_margins
+    if not candidates and len(chains) > 1:
+        raise JaxposeInputError(
+            f"heatmaps.first_margin {list(chains)}: each chain of passes gives its own point per landmark; "
+            "predict them as candidates, or give one margin"
+        )
+    results = [_predict_chain(ds, points, cfg, truth, variables, indices, boxes, first, ensemble, candidates)
+               for first in chains]
+    if len(results) == 1:
+        return results[0]
+    uv, conf = (np.concatenate([r[i] for r in results], axis=2) for i in (0, 1))
+    return uv, conf, np.logical_and.reduce([r[2] for r in results])
+
+
+def _predict_chain(ds, points, cfg: Config, truth: Truth, variables, indices, boxes, first_margin: float,
+                   ensemble: bool, candidates: bool):
+    """One chain of ``predict_landmarks``: its first pass crops ``first_margin``."""
     boxes = np.array(boxes, dtype=np.float64, copy=True)
     passes = 1 + cfg.heatmaps.recrop
     for p in range(passes):
         if p:
             found = np.asarray(landmark_boxes(jnp.asarray(uv), ds.camera, cfg.landmarks.margin))
             boxes[indices] = np.where(valid[:, None], found, boxes[indices])
-        margin = cfg.heatmaps.first_margin if p == 0 else None
+        margin = first_margin if p == 0 else cfg.heatmaps.recrop_margin
         task = landmark_task(ds, points, cfg, truth, boxes=boxes, margin=margin)
         last = candidates and p == passes - 1
         uv, conf, valid = predict_all(
