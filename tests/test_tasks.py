@@ -240,6 +240,7 @@ def test_first_margin_reads_a_number_or_a_list():
     assert load_config(None, ["heatmaps.first_margin=1.6"]).heatmaps.chain_margins == (1.6,)
     assert load_config(None, ["heatmaps.first_margin=[1.6, 1.15]"]).heatmaps.chain_margins == (1.6, 1.15)
     assert load_config(None, ["heatmaps.margin=1.2"]).heatmaps.chain_margins == (1.2,)
+    assert HeatmapConfig(first_margin=[1.6, 1.15]).first_margin == (1.6, 1.15)
     with pytest.raises(JaxposeInputError, match="empty list runs no pass"):
         load_config(None, ["heatmaps.first_margin=[]"])
 

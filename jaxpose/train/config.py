@@ -96,6 +96,8 @@ class HeatmapConfig:
         for key in ("coord_weight", "recrop"):
             if not getattr(self, key) >= 0:
                 raise JaxposeInputError(f"heatmaps.{key} must be >= 0, got {getattr(self, key)!r}")
+        if isinstance(self.first_margin, list):  # from Python rather than the config loader
+            object.__setattr__(self, "first_margin", tuple(self.first_margin))
         if self.first_margin == ():
             raise JaxposeInputError("heatmaps.first_margin: an empty list runs no pass; give a number, a list or null")
         for key in ("margin", "first_margin", "recrop_margin"):

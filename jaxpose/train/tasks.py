@@ -327,8 +327,10 @@ def predict_landmarks(
     return uv, conf, np.logical_and.reduce([r[2] for r in results])
 
 
-def _predict_chain(ds, points, cfg: Config, truth: Truth, variables, indices, boxes, first_margin: float,
-                   ensemble: bool, candidates: bool):
+def _predict_chain(
+    ds: PoseDataset, points: np.ndarray, cfg: Config, truth: Truth, variables: dict, indices: np.ndarray,
+    boxes: np.ndarray, first_margin: float, ensemble: bool, candidates: bool,
+):
     """One chain of ``predict_landmarks``: its first pass crops ``first_margin``."""
     boxes = np.array(boxes, dtype=np.float64, copy=True)
     passes = 1 + cfg.heatmaps.recrop
