@@ -102,7 +102,8 @@ class Run:
         so with several chains of passes (``heatmaps.first_margin`` a list) only the first's."""
         all_boxes = np.array(self.truth.boxes, copy=True)
         all_boxes[indices] = boxes
-        first = dataclasses.replace(cfg.heatmaps, first_margin=cfg.heatmaps.chain_margins[0])
+        hm = cfg.heatmaps
+        first = dataclasses.replace(hm, first_margin=hm.chain_margins[0], chain_rotation_deg=hm.chain_rotations[:1])
         return predict_landmarks(self.ds, self.points, dataclasses.replace(cfg, heatmaps=first), self.truth, variables,
                                  indices, all_boxes)
 

@@ -229,6 +229,39 @@ def test_chains_of_passes_give_their_candidates_side_by_side(tiny):
         predict_landmarks(ds, TANGO_LANDMARKS, cfg, truth, variables, idx, boxes)
 
 
+def test_a_quarter_turned_chain_with_four_test_views_predicts_the_upright_chains_points(tiny):
+    # The four test views of a crop turned by 90 degrees are the upright crop's four views, so
+    # the averaged maps, and the points mapped back to the image, are the same.
+    cfg, ds, truth = tiny
+    cfg = _with_heatmaps(cfg, recrop=1, test_rotations=4, loss="softmax_kl")
+    task = landmark_task(ds, TANGO_LANDMARKS, cfg, truth)
+    variables = init_variables(task.model, (1, 64, 64, 1), seed=0, scheme="he")
+    idx = np.arange(len(ds))
+    boxes = truth.boxes + np.array([6.0, -4.0, 6.0, -4.0])
+    upright = predict_landmarks(ds, TANGO_LANDMARKS, cfg, truth, variables, idx, boxes, candidates=True)
+    turned = _with_heatmaps(cfg, first_margin=(1.25, 1.25), chain_rotation_deg=(90.0, 45.0))
+    uv, conf, valid = predict_landmarks(ds, TANGO_LANDMARKS, turned, truth, variables, idx, boxes, candidates=True)
+    assert uv.shape[2] == 2 and np.all(np.isfinite(uv))
+    np.testing.assert_allclose(conf[:, :, :1], upright[1], atol=1e-4)
+    # The untrained net's maps are flat: where two peaks nearly tie, the float rounding of the
+    # turned convolutions can pick the other one, so most points, not all, agree exactly.
+    err = np.linalg.norm(uv[:, :, :1] - upright[0], axis=-1)
+    assert np.mean(err < 1e-3) > 0.8
+    # An eighth of a turn is another view: other points.
+    assert np.mean(np.linalg.norm(uv[:, :, 1:] - upright[0], axis=-1) < 1e-3) < 0.2
+    crop = lambda turn: landmark_task(ds, TANGO_LANDMARKS, cfg, truth, boxes=boxes, rotation_deg=turn).sample(0, None)  # noqa: E731
+    np.testing.assert_array_equal(crop(90.0)["image"], np.rot90(crop(0.0)["image"], -1))
+
+
+def test_chain_rotations_are_one_per_chain():
+    assert HeatmapConfig(first_margin=(1.6, 1.2)).chain_rotations == (0.0, 0.0)
+    assert HeatmapConfig(first_margin=[1.6, 1.2], chain_rotation_deg=[0, 45]).chain_rotations == (0, 45)
+    with pytest.raises(JaxposeInputError, match=r"one turn per chain of heatmaps.first_margin \[1.6, 1.2\]"):
+        HeatmapConfig(first_margin=(1.6, 1.2), chain_rotation_deg=(45.0,))
+    with pytest.raises(JaxposeInputError, match="must be finite"):
+        HeatmapConfig(chain_rotation_deg=(float("nan"),))
+
+
 @pytest.mark.parametrize("key,value", [("margin", 0.0), ("first_margin", -1.0), ("first_margin", float("nan")),
                                        ("first_margin", (1.6, 0.0)), ("recrop_margin", -1.0)])
 def test_crop_margins_must_be_positive(key, value):

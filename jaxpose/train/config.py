@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Literal
 
 from jaxpose.errors import JaxposeInputError
@@ -82,6 +83,10 @@ class HeatmapConfig:
     # Crop side / larger side of the previous landmarks' box in the re-crop passes (None:
     # ``margin``, the training crops' margin).
     recrop_margin: float | None = None
+    # In-plane turn (degrees) of every crop of each chain of passes, one value per chain of
+    # ``first_margin`` (empty: none turned). A turned chain shows the net the satellite at
+    # another angle, so its mistakes differ from an upright chain's.
+    chain_rotation_deg: tuple[float, ...] = ()
     # Points per landmark handed to RANSAC: the decoder's, then the next local maxima of at
     # least candidate_min_ratio of the top peak (jaxpose.heatmaps.peak_candidates). 1 is the
     # paper (one point per landmark).
@@ -96,10 +101,18 @@ class HeatmapConfig:
         for key in ("coord_weight", "recrop"):
             if not getattr(self, key) >= 0:
                 raise JaxposeInputError(f"heatmaps.{key} must be >= 0, got {getattr(self, key)!r}")
-        if isinstance(self.first_margin, list):  # from Python rather than the config loader
-            object.__setattr__(self, "first_margin", tuple(self.first_margin))
+        for key in ("first_margin", "chain_rotation_deg"):  # lists from Python, not the config loader
+            if isinstance(getattr(self, key), list):
+                object.__setattr__(self, key, tuple(getattr(self, key)))
         if self.first_margin == ():
             raise JaxposeInputError("heatmaps.first_margin: an empty list runs no pass; give a number, a list or null")
+        if self.chain_rotation_deg and len(self.chain_rotation_deg) != len(self.chain_margins):
+            raise JaxposeInputError(
+                f"heatmaps.chain_rotation_deg {list(self.chain_rotation_deg)}: one turn per chain of "
+                f"heatmaps.first_margin {list(self.chain_margins)} (or none)"
+            )
+        if not all(math.isfinite(r) for r in self.chain_rotation_deg):
+            raise JaxposeInputError(f"heatmaps.chain_rotation_deg must be finite, got {list(self.chain_rotation_deg)}")
         for key in ("margin", "first_margin", "recrop_margin"):
             value = getattr(self, key)
             for v in value if isinstance(value, tuple) else (value,):
@@ -118,6 +131,11 @@ class HeatmapConfig:
         if self.first_margin is None:
             return (self.margin,)
         return self.first_margin if isinstance(self.first_margin, tuple) else (self.first_margin,)
+
+    @property
+    def chain_rotations(self) -> tuple[float, ...]:
+        """The in-plane turn (degrees) of each chain's crops (``chain_rotation_deg``)."""
+        return self.chain_rotation_deg or (0.0,) * len(self.chain_margins)
 
     @property
     def points_per_landmark(self) -> int:
@@ -196,6 +214,6 @@ class DetectorConfig:
 # up2_path, block_outputs: the same maths, up to float rounding).
 RUNTIME_FIELDS = (
     "checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop", "candidates", "candidate_min_ratio",
-    "first_margin", "recrop_margin", "test_rotations", "test_flips",
+    "first_margin", "recrop_margin", "chain_rotation_deg", "test_rotations", "test_flips",
     "conv_path", "up2_path", "block_outputs", "cache_mb",
 )

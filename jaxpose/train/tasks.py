@@ -143,16 +143,17 @@ def config_decoder(hm: HeatmapConfig):
 
 def landmark_task(
     ds: PoseDataset, points: np.ndarray, cfg: Config, truth: Truth, boxes: np.ndarray | None = None,
-    margin: float | None = None,
+    margin: float | None = None, rotation_deg: float = 0.0,
 ) -> Task:
     """Crops around ``boxes`` (default: the ground-truth boxes), jittered when training, of
-    ``margin`` (default: ``heatmaps.margin``) times the box's larger side."""
+    ``margin`` (default: ``heatmaps.margin``) times the box's larger side; the un-jittered
+    (prediction) crops turned by ``rotation_deg``."""
     size, hm = cfg.heatmaps.input_size, cfg.heatmaps
     boxes = truth.boxes if boxes is None else boxes
     margin = hm.margin if margin is None else margin
 
     def sample(i: int, rng: np.random.Generator | None) -> dict:
-        jitter = CropJitter() if rng is None else sample_jitter(rng, cfg.train.augment)
+        jitter = CropJitter(rotation_deg=rotation_deg) if rng is None else sample_jitter(rng, cfg.train.augment)
         return _crop_sample(ds, truth, i, boxes[i], (size, size), margin, jitter)
 
     return landmark_training(cfg, len(points), sample, truth)
@@ -308,7 +309,7 @@ def predict_landmarks(
     """(uv, confidence, valid) of ``indices``. Each chain of passes (one per value of
     ``heatmaps.first_margin``) crops that margin around ``boxes`` (rows of the whole dataset),
     then runs ``heatmaps.recrop`` passes on the boxes of the previous pass's landmarks (crops of
-    ``heatmaps.recrop_margin``).
+    ``heatmaps.recrop_margin``); all its crops turned by its ``heatmaps.chain_rotation_deg``.
     With ``candidates``, the last pass of each chain gives ``heatmaps.candidates`` points per
     landmark, the chains' side by side (uv (n, k, points_per_landmark, 2), confidence (n, k,
     points_per_landmark); candidate 0 is the first chain's decoder point). Without, one point
@@ -319,8 +320,8 @@ def predict_landmarks(
             f"heatmaps.first_margin {list(chains)}: each chain of passes gives its own point per landmark; "
             "predict them as candidates, or give one margin"
         )
-    results = [_predict_chain(ds, points, cfg, truth, variables, indices, boxes, first, ensemble, candidates)
-               for first in chains]
+    results = [_predict_chain(ds, points, cfg, truth, variables, indices, boxes, first, turn, ensemble, candidates)
+               for first, turn in zip(chains, cfg.heatmaps.chain_rotations)]
     if len(results) == 1:
         return results[0]
     uv, conf = (np.concatenate([r[i] for r in results], axis=2) for i in (0, 1))
@@ -329,9 +330,10 @@ def predict_landmarks(
 
 def _predict_chain(
     ds: PoseDataset, points: np.ndarray, cfg: Config, truth: Truth, variables: dict, indices: np.ndarray,
-    boxes: np.ndarray, first_margin: float, ensemble: bool, candidates: bool,
+    boxes: np.ndarray, first_margin: float, rotation_deg: float, ensemble: bool, candidates: bool,
 ):
-    """One chain of ``predict_landmarks``: its first pass crops ``first_margin``."""
+    """One chain of ``predict_landmarks``: its first pass crops ``first_margin``, every pass's
+    crops are turned by ``rotation_deg``."""
     boxes = np.array(boxes, dtype=np.float64, copy=True)
     passes = 1 + cfg.heatmaps.recrop
     for p in range(passes):
@@ -339,7 +341,7 @@ def _predict_chain(
             found = np.asarray(landmark_boxes(jnp.asarray(uv), ds.camera, cfg.landmarks.margin))
             boxes[indices] = np.where(valid[:, None], found, boxes[indices])
         margin = first_margin if p == 0 else cfg.heatmaps.recrop_margin
-        task = landmark_task(ds, points, cfg, truth, boxes=boxes, margin=margin)
+        task = landmark_task(ds, points, cfg, truth, boxes=boxes, margin=margin, rotation_deg=rotation_deg)
         last = candidates and p == passes - 1
         uv, conf, valid = predict_all(
             task, cfg, variables, indices, cfg.train.batch_size, cfg.train.workers, ensemble, candidates=last
