@@ -50,6 +50,7 @@ heatmaps:
   recrop: 0
   first_margin: null
   recrop_margin: null
+  chain_rotation_deg: []
   candidates: 1
   candidate_min_ratio: 0.1
   test_rotations: 1
