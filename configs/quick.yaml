@@ -70,12 +70,13 @@ heatmaps:
   # 0.242, 0.265 -> 0.255, 0.278 -> 0.261; images with S_T > 1: 9 -> 2, 8 -> 7, 5 -> 5 (fold 1
   # at 1.44: 0.263, at 1.75: 0.259, at 2.07: 0.433); fold 1 from scratch at 6f29712: 0.301 ->
   # 0.279. (docs/results.md: "2026-12-17 09:15", "10:45")
-  # A second chain of passes from a 1.15x first crop, its candidates beside the first's: the
-  # nets of runs/final6_f1, runs/fm16_f2, runs/fm16_f3 (folds 1-3), with the re-crops below,
-  # mean S after SA-LMPE 0.248 / 0.237 / 0.248 with one chain, 0.223 / 0.233 / 0.238 with two
-  # (a second chain from 2.2x: 0.251 / 0.220 / 0.243); ~1 minute more per fold.
-  # (docs/results.md: "2026-12-17 12:30")
-  first_margin: [1.6, 1.15]
+  # A second chain of passes, every crop turned by 45 degrees, its candidates beside the first
+  # chain's: the nets of runs/final6_f1, runs/fm16_f2, runs/fm16_f3 (folds 1-3), with the
+  # re-crops below, mean S after SA-LMPE 0.248 / 0.237 / 0.248 with one chain, 0.209 / 0.210 /
+  # 0.225 with the turned one, 0.223 / 0.233 / 0.238 with an upright second chain from 1.15x
+  # first crops; ~1 minute more per fold. (docs/results.md: "2026-12-17 12:30", "13:25")
+  first_margin: [1.6, 1.6]
+  chain_rotation_deg: [0, 45]
   # The re-crops at 1.0x the previous landmarks' box instead of the training crops' 1.15x (the
   # landmark boxes hold the satellite whole; the scale jitter trains 0.75-1.25x): the same nets,
   # one chain, mean S 0.279 -> 0.248 / 0.255 -> 0.237 / 0.261 -> 0.248, median E_R 1.44 ->
