@@ -21,8 +21,8 @@ def tiny_args(tmp_path, root):
                 f"data: {{root: {root}, n_folds: 6}}",
                 "synthetic: {n: 40, seed: 2, scale: 0.1}",
                 f"model: {TINY_NET}",
-                # Two chains of passes (one re-crop each): RANSAC gets 2 x 2 candidates per landmark.
-                "heatmaps: {input_size: 64, candidates: 2, recrop: 1, first_margin: [1.4, 1.15], recrop_margin: 1.0}",
+                # Two chains of passes: RANSAC gets 2 x 2 candidates per landmark.
+                "heatmaps: {input_size: 64, candidates: 2, first_margin: [1.4, 1.15]}",
                 f"train: {TINY_TRAIN}",
                 f"detector: {{input_size: 64, input_height: 32, loss: softmax_kl, model: {TINY_NET}, train: {TINY_TRAIN}}}",
                 "pose: {max_lm_steps: 3}",

@@ -210,7 +210,7 @@ def test_recrop_predicts_again_around_the_box_of_the_previous_landmarks(tiny, fi
 
 def test_chains_of_passes_give_their_candidates_side_by_side(tiny):
     cfg, ds, truth = tiny
-    cfg = _with_heatmaps(cfg, recrop=1, candidates=2, first_margin=(1.6, 1.15), recrop_margin=1.05)
+    cfg = _with_heatmaps(cfg, candidates=2, first_margin=(1.6, 1.15))
     assert cfg.heatmaps.points_per_landmark == 4
     task = landmark_task(ds, TANGO_LANDMARKS, cfg, truth)
     variables = init_variables(task.model, (1, 64, 64, 1), seed=0, scheme="he")
@@ -233,7 +233,7 @@ def test_a_quarter_turned_chain_with_four_test_views_predicts_the_upright_chains
     # The four test views of a crop turned by 90 degrees are the upright crop's four views, so
     # the averaged maps, and the points mapped back to the image, are the same.
     cfg, ds, truth = tiny
-    cfg = _with_heatmaps(cfg, recrop=1, test_rotations=4, loss="softmax_kl")
+    cfg = _with_heatmaps(cfg, test_rotations=4, loss="softmax_kl")
     task = landmark_task(ds, TANGO_LANDMARKS, cfg, truth)
     variables = init_variables(task.model, (1, 64, 64, 1), seed=0, scheme="he")
     idx = np.arange(len(ds))
