@@ -109,6 +109,9 @@ detector:
   size_weight: 0.02
   radius: 6
   test_flips: 1
+  box_candidates: 1
+  box_nms_radius: 6.0
+  box_switch_ratio: 2.0
 train:
   seed: 0
   fold: 1

@@ -148,6 +148,13 @@ detector:
   # 0.700 / 0.691 -> 0.711, under 0.5: 12.8% -> 10.9% / 12.9% -> 9.0%; mean S 0.424 -> 0.375 /
   # 0.375 -> 0.376. (docs/results.md: "2026-12-16 22:15")
   test_flips: 4
+  # The top four peaks of the centre map as boxes; the landmark net's mean confidence on a
+  # one-view first crop of each replaces the top box where another scores twice as high (a
+  # small satellite over clouds is often a lesser peak). Fold 1 (runs/final8_f1's nets):
+  # 12 boxes switched, 9 of the 20 under IoU 0.1 found, none broken; mean S after SA-LMPE
+  # 0.245 -> 0.220. (docs/results.md: "2026-12-17 15:10")
+  box_candidates: 4
+  box_switch_ratio: 2.0
   loss: softmax_kl
   sigma: 2.0
   size_weight: 1.0

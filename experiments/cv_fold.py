@@ -71,6 +71,7 @@ from jaxpose.train.checkpoint import config_differences
 from jaxpose.train.loop import train
 from jaxpose.train.tasks import (
     Truth,
+    choose_boxes,
     detector_task,
     ground_truth,
     landmark_errors,
@@ -147,10 +148,16 @@ def stage_detector(cfg, ds, truth, train_idx, held, run_dir: Path, progress: boo
     run = cfg.detector.train
     state = train(task, run, train_idx, run_dir / "detector", config=sections(cfg, DETECTOR_SECTIONS),
                   resume=True, progress=progress)
-    boxes, conf, valid = predict_all(task, cfg, state.variables, held, run.batch_size, run.workers)
+    several = cfg.detector.box_candidates > 1
+    boxes, conf, valid = predict_all(task, cfg, state.variables, held, run.batch_size, run.workers,
+                                     candidates=several)
+    # boxes / confidence: the top peak's; with detector.box_candidates, all of them too (the
+    # landmark net chooses among them once trained).
+    arrays = {"boxes": boxes[:, 0], "confidence": conf[:, 0], "candidate_boxes": boxes,
+              "candidate_confidence": conf} if several else {"boxes": boxes, "confidence": conf}
     if distributed.is_writer():
-        atomic_write(run_dir / "boxes.npz", lambda p: np.savez(p, boxes=boxes, confidence=conf, valid=valid))
-    return {**iou_report(truth.boxes[held][valid], boxes[valid]), "skipped_images": int((~valid).sum())}
+        atomic_write(run_dir / "boxes.npz", lambda p: np.savez(p, valid=valid, **arrays))
+    return {**iou_report(truth.boxes[held][valid], arrays["boxes"][valid]), "skipped_images": int((~valid).sum())}
 
 
 def train_landmark_net(cfg, ds, points, truth, train_idx, run_dir: Path, progress: bool, on_step=None):
@@ -200,7 +207,12 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
     """``trained()``: the state of a training that ran beside the detector (waits for it)."""
     with np.load(run_dir / "boxes.npz") as f:
         held_boxes, box_valid = f["boxes"], f["valid"]
+        box_candidates = f["candidate_boxes"] if "candidate_boxes" in f else None
     state = trained() if trained is not None else train_landmark_net(cfg, ds, points, truth, train_idx, run_dir, progress)
+    checked = {}
+    if box_candidates is not None:
+        held_boxes, choice, scores = choose_boxes(ds, points, cfg, truth, state.variables, held, box_candidates)
+        checked = {"box_choice": choice, "box_scores": scores}
     boxes = np.array(truth.boxes, copy=True)
     boxes[held] = np.where(box_valid[:, None], held_boxes, truth.boxes[held])
     candidates = cfg.heatmaps.points_per_landmark > 1
@@ -209,9 +221,12 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
     # uv / confidence: the decoder's point per landmark; with candidates, all of them too.
     arrays = {"uv": uv[:, :, 0], "confidence": conf[:, :, 0], "candidates_uv": uv, "candidates_confidence": conf} \
         if candidates else {"uv": uv, "confidence": conf}
+    # boxes: the held-out images' boxes the first crops were cut from (the checked ones).
     if distributed.is_writer():
-        atomic_write(run_dir / "landmarks_pred.npz", lambda p: np.savez(p, valid=valid, **arrays))
-    return {**_landmark_error(truth, held, arrays["uv"], valid), "skipped_images": int((~valid).sum())}
+        atomic_write(run_dir / "landmarks_pred.npz",
+                     lambda p: np.savez(p, valid=valid, boxes=held_boxes, **arrays, **checked))
+    return {**_landmark_error(truth, held, arrays["uv"], valid), "skipped_images": int((~valid).sum()),
+            **({"boxes_switched": int((checked["box_choice"] > 0).sum())} if checked else {})}
 
 
 def _landmark_error(truth: Truth, held: np.ndarray, uv: np.ndarray, valid: np.ndarray) -> dict:
@@ -235,8 +250,11 @@ def stage_init(cfg, ds, points, run_dir: Path) -> dict:
     with np.load(run_dir / "landmarks_pred.npz") as f:
         key = "candidates_" if "candidates_uv" in f else ""
         uv, conf = f[key + "uv"], f[key + "confidence"]
-    with np.load(run_dir / "boxes.npz") as f:
-        boxes = f["boxes"]
+        # The boxes the landmarks were cropped from (runs before they were stored: the detector's).
+        boxes = f["boxes"] if "boxes" in f else None
+    if boxes is None:
+        with np.load(run_dir / "boxes.npz") as f:
+            boxes = f["boxes"]
     init, chosen_conf, depth = initial_poses(cfg, ds.camera, points, uv, conf, boxes)
     atomic_write(run_dir / "init.npz", lambda p: np.savez(
         p, q=init.q, t=init.t, valid=init.valid, stage=init.stage, inliers=init.inliers, choice=init.choice,
@@ -278,6 +296,10 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, m
         "n_images": int(valid.sum()),
         "skipped_images": int((~valid).sum()),
         "detection": iou_report(truth.boxes[held][valid], box["boxes"][valid]),
+        # The boxes the first crops used: the detector's after the landmark net's check
+        # (detector.box_candidates; the same as "detection" without it).
+        **({"detection_checked": iou_report(truth.boxes[held][valid], lmp["boxes"][valid]),
+            "boxes_switched": int((lmp["box_choice"] > 0).sum())} if "box_choice" in lmp else {}),
         # The second stage's box: the ground truth's box rule on the last pass's landmarks
         # (heatmaps.recrop passes, each cropped on the previous one's box).
         "detection_refined": iou_report(truth.boxes[held][valid], np.asarray(landmark_boxes(jnp.asarray(lmp["uv"]), ds.camera, margin))[valid]),

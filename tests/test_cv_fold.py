@@ -24,7 +24,9 @@ def tiny_args(tmp_path, root):
                 # Two chains of passes: RANSAC gets 2 x 2 candidates per landmark.
                 "heatmaps: {input_size: 64, candidates: 2, first_margin: [1.4, 1.15]}",
                 f"train: {TINY_TRAIN}",
-                f"detector: {{input_size: 64, input_height: 32, loss: softmax_kl, model: {TINY_NET}, train: {TINY_TRAIN}}}",
+                # Two boxes per image, which the landmark net checks.
+                f"detector: {{input_size: 64, input_height: 32, loss: softmax_kl, box_candidates: 2, model: {TINY_NET}, "
+                f"train: {TINY_TRAIN}}}",
                 "pose: {max_lm_steps: 3}",
             ]
         )
@@ -75,6 +77,14 @@ def test_resumes_at_the_stage_it_reached(killed_then_resumed, capsys):
     with np.load(tmp / "run" / "landmarks_pred.npz") as f:
         assert f["candidates_uv"].shape[2:] == (4, 2)
         np.testing.assert_array_equal(f["uv"], f["candidates_uv"][:, :, 0])
+        lm_boxes, choice, box_scores = f["boxes"], f["box_choice"], f["box_scores"]
+    with np.load(tmp / "run" / "boxes.npz") as f:
+        assert f["candidate_boxes"].shape == (len(choice), 2, 4)
+        np.testing.assert_array_equal(f["boxes"], f["candidate_boxes"][:, 0])
+        np.testing.assert_array_equal(lm_boxes, f["candidate_boxes"][np.arange(len(choice)), choice])
+    assert box_scores.shape == (len(choice), 2) and np.all(np.isfinite(box_scores))
+    assert metrics["boxes_switched"] == int((choice > 0).sum())
+    assert 0 <= metrics["detection_checked"]["iou_mean"] <= 1
 
 
 def test_metrics_report_and_figures(killed_then_resumed):

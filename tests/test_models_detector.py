@@ -7,7 +7,7 @@ import pytest
 
 from jaxpose.errors import JaxposeInputError
 from jaxpose.heatmaps import gaussian_heatmaps, input_to_heatmap
-from jaxpose.models import DETECTOR_OUTPUTS, decode_boxes, detector_loss, detector_maps, hrnet_small
+from jaxpose.models import DETECTOR_OUTPUTS, decode_box_candidates, decode_boxes, detector_loss, detector_maps, hrnet_small
 from jaxpose.train.config import DetectorConfig
 
 SIZE = 64
@@ -65,3 +65,43 @@ def test_detector_window_must_be_a_multiple_of_32(field, value):
     with pytest.raises(JaxposeInputError, match=f"detector.{field} must be a positive multiple of 32"):
         DetectorConfig(**{field: value})
     assert DetectorConfig(input_size=256, input_height=160).window == (256, 160)
+
+
+@pytest.mark.parametrize("background", [0.0, -0.3])
+def test_box_candidates_decode_the_peaks_best_first(background):
+    """Two satellites' worth of centre peaks (heights 1 and 0.6) on a 32 x 32 map, each with
+    its own log size around it: box 0 is decode_boxes', box 1 the lesser peak's; a third
+    box, with nothing left but the tails and the background (negative for an MSE-trained
+    map), lies outside the first two peaks' discs."""
+    size, hm = 128, 32
+    stride = size / hm
+    big, small = np.array([30.0, 40.0, 70.0, 80.0]), np.array([90.0, 10.0, 110.0, 30.0])
+    heat = np.zeros((1, hm, hm))
+    log_size = np.zeros((1, hm, hm, 2))
+    peaks = []
+    for box, height in ((big, 1.0), (small, 0.6)):
+        c = input_to_heatmap(jnp.asarray(0.5 * (box[:2] + box[2:]))[None], stride)
+        g = np.asarray(gaussian_heatmaps(c[:, None], hm, hm, 1.5))[..., 0]
+        heat += height * g
+        peaks.append(height * g.max())
+        log_size[g[..., None].repeat(2, -1) > 0.05] = np.tile(np.log((box[2:] - box[:2]) / size), int((g > 0.05).sum()))
+    out = jnp.asarray(np.concatenate([heat[..., None] + background, log_size], -1))
+    boxes, conf = decode_box_candidates(out, size, radius=3, n=3, nms_radius=5)
+    assert boxes.shape == (1, 3, 4) and conf.shape == (1, 3)
+    top, top_conf = decode_boxes(out, size, radius=3)
+    np.testing.assert_array_equal(boxes[:, 0], top)
+    np.testing.assert_array_equal(conf[:, 0], top_conf)
+    np.testing.assert_allclose(boxes[0, 0], big, atol=0.5)
+    np.testing.assert_allclose(boxes[0, 1], small, atol=0.5)
+    np.testing.assert_allclose(conf[0, :2], np.array(peaks) + background, atol=1e-3)
+    third = 0.5 * (boxes[0, 2, :2] + boxes[0, 2, 2:])
+    for box in (big, small):
+        assert np.linalg.norm(third - 0.5 * (box[:2] + box[2:])) > (5 - 1) * stride  # outside the discs
+    assert float(conf[0, 2]) < float(conf[0, 1])
+
+
+@pytest.mark.parametrize("field, value", [("box_candidates", 0), ("box_candidates", 1.5), ("box_nms_radius", 0.0),
+                                          ("box_switch_ratio", 0.9), ("box_switch_ratio", float("inf"))])
+def test_box_candidate_settings_are_checked(field, value):
+    with pytest.raises(JaxposeInputError, match=f"detector.{field}"):
+        DetectorConfig(**{field: value})

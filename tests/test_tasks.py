@@ -26,6 +26,7 @@ from jaxpose.models import detector_maps, init_variables
 from jaxpose.train.config import DetectorConfig, HeatmapConfig, ModelConfig, TrainConfig
 from jaxpose.train.ensemble import stack_variables
 from jaxpose.train.tasks import (
+    choose_boxes,
     config_decoder,
     detector_task,
     ground_truth,
@@ -303,3 +304,43 @@ def test_rectangular_detector_window_letterboxes_the_image_at_its_aspect(tiny):
     # An untrained net's maps are nearly flat: the views differ by ~1e-4, far above float32's.
     np.testing.assert_allclose(conf4, mean.max(axis=(1, 2)), rtol=2e-6)
     assert np.max(np.abs(conf4 / conf - 1)) > 1e-4
+
+
+def test_the_detectors_box_candidates_are_its_top_box_then_lesser_peaks(tiny):
+    cfg, ds, truth = tiny
+    cfg = dataclasses.replace(cfg, detector=DetectorConfig(model=TINY, input_size=96, input_height=64,
+                                                           loss="softmax_kl", box_candidates=3))
+    task = detector_task(ds, cfg, truth)
+    variables = init_variables(task.model, (1, 64, 96, 1), seed=0, scheme="he")
+    top, top_conf, _ = predict_all(task, cfg, variables, np.arange(4), 4, 1)
+    boxes, conf, valid = predict_all(task, cfg, variables, np.arange(4), 4, 1, candidates=True)
+    assert boxes.shape == (4, 3, 4) and conf.shape == (4, 3) and valid.all()
+    np.testing.assert_allclose(boxes[:, 0], top, atol=1e-5)
+    np.testing.assert_allclose(conf[:, 0], top_conf, atol=1e-6)
+    assert np.all(np.diff(conf, axis=1) <= 1e-7)  # each peak's map holds less than the one before
+
+
+def test_the_landmark_net_checks_the_detectors_box_candidates(tiny):
+    """Candidate k's score is the net's mean confidence on a one-view first crop of it; the
+    choice switches from candidate 0 where another scores box_switch_ratio times higher."""
+    cfg, ds, truth = tiny
+    cfg = _with_heatmaps(cfg, test_rotations=4, first_margin=(1.4, 1.15), candidates=2)
+    task = landmark_task(ds, TANGO_LANDMARKS, cfg, truth)
+    variables = init_variables(task.model, (1, 64, 64, 1), seed=0, scheme="he")
+    idx = np.arange(2, len(ds))
+    shifted = truth.boxes + np.array([40.0, 20.0, 40.0, 20.0])
+    cands = np.stack([truth.boxes[idx], shifted[idx], truth.boxes[idx]], 1)
+    switch = lambda ratio: dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, box_switch_ratio=ratio))  # noqa: E731
+    boxes, choice, scores = choose_boxes(ds, TANGO_LANDMARKS, switch(1.0), truth, variables, idx, cands)
+    one_view = _with_heatmaps(cfg, test_rotations=1)
+    for k, rows in enumerate((truth.boxes, shifted)):
+        crop = landmark_task(ds, TANGO_LANDMARKS, one_view, truth, boxes=rows, margin=1.4)
+        np.testing.assert_allclose(scores[:, k], predict_all(crop, one_view, variables, idx, 4, 1)[1].mean(-1))
+    np.testing.assert_array_equal(scores[:, 0], scores[:, 2])  # the same box, the same score: no switch to it
+    expected = np.where(scores[:, 1] > scores[:, 0], 1, 0)
+    assert 0 < expected.sum() < len(idx)  # the untrained net prefers either box somewhere
+    np.testing.assert_array_equal(choice, expected)
+    np.testing.assert_array_equal(boxes, cands[np.arange(len(idx)), expected])
+    never = choose_boxes(ds, TANGO_LANDMARKS, switch(1e9), truth, variables, idx, cands)
+    np.testing.assert_array_equal(never[1], 0)
+    np.testing.assert_array_equal(never[0], cands[:, 0])

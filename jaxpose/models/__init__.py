@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 import jax.numpy as jnp
 
 from jaxpose.models.detector import N_OUTPUTS as DETECTOR_OUTPUTS
-from jaxpose.models.detector import decode_boxes, detector_loss, detector_maps
+from jaxpose.models.detector import decode_box_candidates, decode_boxes, detector_loss, detector_maps
 from jaxpose.models.hrnet import HRNet, hrnet_small, init_variables
 
 if TYPE_CHECKING:
@@ -33,4 +33,4 @@ def build_hrnet(cfg: "ModelConfig", n_out: int) -> HRNet:
     )
 
 
-__all__ = ["DETECTOR_OUTPUTS", "HRNet", "build_hrnet", "decode_boxes", "detector_loss", "detector_maps", "hrnet_small", "init_variables"]
+__all__ = ["DETECTOR_OUTPUTS", "HRNet", "build_hrnet", "decode_box_candidates", "decode_boxes", "detector_loss", "detector_maps", "hrnet_small", "init_variables"]

@@ -72,3 +72,24 @@ def decode_boxes(
     size = jnp.exp(_sample(out[..., 1:], centre_hm)) * input_size
     centre = heatmap_to_input(centre_hm, stride)
     return jnp.concatenate([centre - size / 2, centre + size / 2], axis=-1), out[..., 0].max(axis=(1, 2))
+
+
+def decode_box_candidates(
+    out: Float[Array, "b h w 3"], input_size: int, radius: int, n: int, nms_radius: float
+) -> tuple[Float[Array, "b n 4"], Float[Array, "b n"]]:
+    """``n`` boxes per image and their confidences, best first: box k is ``decode_boxes`` of
+    the centre map with a disc of ``nms_radius`` heatmap pixels set to the map's minimum around
+    the top pixel of each earlier box's map (a small satellite over clouds is often a lesser
+    peak; box 0 is ``decode_boxes``'s)."""
+    yy, xx = jnp.mgrid[: out.shape[1], : out.shape[2]]
+    floor = out[..., 0].min(axis=(1, 2), keepdims=True)
+    boxes, confs = [], []
+    for _ in range(n):
+        b, c = decode_boxes(out, input_size, radius)
+        boxes.append(b)
+        confs.append(c)
+        top = out[..., 0].reshape(out.shape[0], -1).argmax(-1)
+        py, px = top // out.shape[2], top % out.shape[2]
+        disc = (yy - py[:, None, None]) ** 2 + (xx - px[:, None, None]) ** 2 <= nms_radius**2
+        out = out.at[..., 0].set(jnp.where(disc, floor, out[..., 0]))
+    return jnp.stack(boxes, 1), jnp.stack(confs, 1)

@@ -195,10 +195,23 @@ class DetectorConfig:
     # Test-time mirror images: the maps are the mean over the image and its left-right (2),
     # or left-right, up-down and doubly (4) mirrored copies, each mirrored back. 1: one pass.
     test_flips: Literal[1, 2, 4] = 1
+    # Boxes per image from the centre map's peaks (decode_box_candidates; 1: its top peak
+    # alone). With more, the landmark net checks them (tasks.choose_boxes): a lesser peak's
+    # box replaces the top one's where the net's mean confidence on its crop is
+    # ``box_switch_ratio`` times higher.
+    box_candidates: int = 1
+    box_nms_radius: float = 6.0  # heatmap pixels around an earlier peak that the next skips
+    box_switch_ratio: float = 2.0
 
     def __post_init__(self):
         if self.test_flips not in (1, 2, 4):
             raise JaxposeInputError(f"detector.test_flips must be 1, 2 or 4, got {self.test_flips!r}")
+        if not (isinstance(self.box_candidates, int) and self.box_candidates >= 1):
+            raise JaxposeInputError(f"detector.box_candidates must be an integer >= 1, got {self.box_candidates!r}")
+        if not self.box_nms_radius > 0:
+            raise JaxposeInputError(f"detector.box_nms_radius must be positive, got {self.box_nms_radius!r}")
+        if not (self.box_switch_ratio >= 1 and math.isfinite(self.box_switch_ratio)):
+            raise JaxposeInputError(f"detector.box_switch_ratio must be finite and >= 1, got {self.box_switch_ratio!r}")
         for key in ("input_size", "input_height"):
             value = getattr(self, key)
             if value is not None and not (value >= 32 and value % 32 == 0):
@@ -215,5 +228,6 @@ class DetectorConfig:
 RUNTIME_FIELDS = (
     "checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop", "candidates", "candidate_min_ratio",
     "first_margin", "recrop_margin", "chain_rotation_deg", "test_rotations", "test_flips",
+    "box_candidates", "box_nms_radius", "box_switch_ratio",
     "conv_path", "up2_path", "block_outputs", "cache_mb",
 )

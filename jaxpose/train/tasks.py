@@ -15,7 +15,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, UInt8
+from jaxtyping import Array, Float, Int, UInt8
 
 from jaxpose.data import PoseDataset, in_frame
 from jaxpose.data.crops import CropJitter, apply_affine, invert_affine, jittered_affine, sample_jitter, warp_crop
@@ -35,7 +35,7 @@ from jaxpose.heatmaps import (
 )
 from jaxpose.landmarks import landmark_boxes, project_landmarks
 from jaxpose.metrics.boxes import box_iou
-from jaxpose.models import DETECTOR_OUTPUTS, build_hrnet, decode_boxes, detector_loss, detector_maps
+from jaxpose.models import DETECTOR_OUTPUTS, build_hrnet, decode_box_candidates, decode_boxes, detector_loss, detector_maps
 from jaxpose.config import Config
 from jaxpose.train.config import AugmentConfig, HeatmapConfig
 from jaxpose.train.ensemble import ensemble_heatmaps
@@ -199,18 +199,20 @@ def predictor(task: Task, cfg: Config, ensemble: bool = False, candidates: bool 
     """jit(variables, images, affines) -> the task's prediction in full-image pixels. With
     ``ensemble``, ``variables`` are stacked fold models whose outputs are averaged (§4.2).
     With ``candidates``, the landmark net gives ``heatmaps.candidates`` points per landmark
-    ((b, k, c, 2) and (b, k, c) confidences; see ``peak_candidates``)."""
+    ((b, k, c, 2) and (b, k, c) confidences; see ``peak_candidates``), the detector
+    ``detector.box_candidates`` boxes per image ((b, n, 4) and (b, n); see
+    ``decode_box_candidates``)."""
     det = cfg.detector
     return _predictor(
         task.name, task.model, task.input_size, cfg.heatmaps, det.radius, det.loss, det.sigma, det.test_flips,
-        ensemble, candidates,
+        det.box_candidates if candidates else 1, det.box_nms_radius, ensemble, candidates,
     )
 
 
 @functools.lru_cache(maxsize=8)
 def _predictor(
     name: str, model: nn.Module, input_size: int, hm: HeatmapConfig, radius: int, det_loss: str, det_sigma: float,
-    det_flips: int, ensemble: bool, candidates: bool,
+    det_flips: int, n_boxes: int, box_nms_radius: float, ensemble: bool, candidates: bool,
 ):
     """Cached on what the prediction depends on: crops from other boxes reuse the compilation."""
 
@@ -247,10 +249,14 @@ def _predictor(
 
         def predict(variables, images, affines):
             out = forward(variables, images)
-            boxes, conf = decode_boxes(out, input_size, radius)
+            if not candidates:
+                boxes, conf = decode_boxes(out, input_size, radius)
+            else:
+                boxes, conf = decode_box_candidates(out, input_size, radius, n_boxes, box_nms_radius)
             # Evaluation crops are not rotated, so the box stays axis-aligned in the image.
-            corners = apply_affine(invert_affine(affines), boxes.reshape(-1, 2, 2))
-            return corners.reshape(-1, 4), conf
+            corners = apply_affine(invert_affine(affines)[:, None] if candidates else invert_affine(affines),
+                                   boxes.reshape(*boxes.shape[:-1], 2, 2))
+            return corners.reshape(boxes.shape), conf
 
     return jax.jit(predict)
 
@@ -293,6 +299,34 @@ def predict_all(
         confs.append(np.asarray(c))
         valid.append(arrays["valid"] > 0)
     return np.concatenate(preds), np.concatenate(confs), np.concatenate(valid)
+
+
+def choose_boxes(
+    ds: PoseDataset, points: np.ndarray, cfg: Config, truth: Truth, variables: dict, indices: np.ndarray,
+    candidates: Float[np.ndarray, "n c 4"], ensemble: bool = False,
+) -> tuple[Float[np.ndarray, "n 4"], Int[np.ndarray, "n"], Float[np.ndarray, "n c"]]:
+    """(boxes, choice, scores) of ``indices`` from the detector's ``candidates`` (best first):
+    each candidate's score is the landmark net's mean confidence over its landmarks on an
+    upright first crop (the first chain's margin, one view: a check, not the measurement);
+    a candidate replaces candidate 0 where it scores ``detector.box_switch_ratio`` times
+    higher (the net sees no satellite on a crop of clouds)."""
+    margin = cfg.heatmaps.chain_margins[0]
+    one_view = dataclasses.replace(cfg, heatmaps=dataclasses.replace(cfg.heatmaps, test_rotations=1))
+    scores, readable = [], []
+    for k in range(candidates.shape[1]):
+        boxes = np.array(truth.boxes, dtype=np.float64, copy=True)
+        boxes[indices] = candidates[:, k]
+        task = landmark_task(ds, points, one_view, truth, boxes=boxes, margin=margin)
+        _, conf, valid = predict_all(task, one_view, variables, indices, cfg.train.batch_size, cfg.train.workers,
+                                     ensemble)
+        scores.append(conf.mean(-1))
+        readable.append(valid)
+    scores = np.stack(scores, 1)
+    rows = np.arange(len(indices))
+    best = scores.argmax(1)
+    switch = np.logical_and.reduce(readable) & (scores[rows, best] > cfg.detector.box_switch_ratio * scores[:, 0])
+    choice = np.where(switch, best, 0)
+    return candidates[rows, choice], choice, scores
 
 
 def predict_landmarks(
