@@ -151,8 +151,9 @@ detector:
   # The top four peaks of the centre map as boxes; the landmark net's mean confidence on a
   # one-view first crop of each replaces the top box where another scores twice as high (a
   # small satellite over clouds is often a lesser peak). Fold 1 (runs/final8_f1's nets):
-  # 12 boxes switched, 9 of the 20 under IoU 0.1 found, none broken; mean S after SA-LMPE
-  # 0.245 -> 0.220. (docs/results.md: "2026-12-17 15:10")
+  # 12 boxes switched, 9 of the 20 under IoU 0.1 found, none lost; mean S after SA-LMPE
+  # 0.245 -> 0.220. Fold 2 (runs/final8_f2): 16 switched, 6 of 21 found, none lost; 0.230 ->
+  # 0.207. (docs/results.md: "2026-12-17 15:10")
   box_candidates: 4
   box_switch_ratio: 2.0
   loss: softmax_kl
