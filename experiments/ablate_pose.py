@@ -97,7 +97,7 @@ class Run:
         return self._nets
 
     def landmarks(self, cfg: Config, variables: dict, indices: np.ndarray, boxes: np.ndarray):
-        """(uv, confidence, valid) of ``indices`` from crops around ``boxes`` (the detector's),
+        """(uv, confidence, valid) of ``indices`` from crops around ``boxes`` (one per index),
         as cv_fold predicts them (with its ``heatmaps.recrop`` passes); one point per landmark,
         so with several chains of passes (``heatmaps.first_margin`` a list) only the first's."""
         all_boxes = np.array(self.truth.boxes, copy=True)
@@ -122,6 +122,10 @@ def open_run(run_dir: Path) -> Run:
     train_idx, held = fold_indices(len(ds), cfg.train.fold, cfg.data.n_folds)
     with np.load(run_dir / "boxes.npz") as f:
         held_boxes, box_valid = f["boxes"], f["valid"]
+    with np.load(run_dir / "landmarks_pred.npz") as f:
+        # The boxes the run's landmarks were cropped from (after the landmark net's check of
+        # the detector's candidates, detector.box_candidates), where the run stored them.
+        held_boxes = f["boxes"] if "boxes" in f else held_boxes
     return Run(run_dir, cfg, ds, np.asarray(read_landmarks(run_dir / "landmarks.json").points),
                cv_fold.load_truth(run_dir), train_idx, held, box_valid, held_boxes)
 
@@ -162,7 +166,7 @@ def evaluate(run: Run, uv, conf, valid, pose_cfg=None, schedule=None) -> dict:
 
 
 def predict_held(run: Run, variables: dict, decoder: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Held-out landmarks from the detector's boxes, decoded with ``decoder``."""
+    """Held-out landmarks from the run's boxes (``open_run``), decoded with ``decoder``."""
     cfg = dataclasses.replace(run.cfg, heatmaps=dataclasses.replace(run.cfg.heatmaps, decoder=decoder))
     boxes = np.where(run.box_valid[:, None], run.held_boxes, run.truth.boxes[run.held])
     uv, conf, ok = run.landmarks(cfg, variables, run.held, boxes)

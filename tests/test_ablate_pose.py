@@ -266,6 +266,23 @@ def test_cli_names_the_missing_file(tmp_path, small_run, capsys):
     assert f"{run / 'detector' / 'checkpoints'}: no checkpoint" in capsys.readouterr().err
 
 
+def test_the_run_is_read_with_the_boxes_its_landmarks_were_cropped_from(tmp_path, small_run):
+    """Where cv_fold stored the boxes the landmark net checked (detector.box_candidates), the
+    ablations crop from those; an older run's landmarks come from the detector's boxes."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(small_run[-1], run)
+    with np.load(run / "boxes.npz") as f:
+        detector_boxes = f["boxes"]
+    assert np.array_equal(ablate_pose.open_run(run).held_boxes, detector_boxes)
+    with np.load(run / "landmarks_pred.npz") as f:
+        lmp = dict(f)
+    checked = detector_boxes + 7.0
+    np.savez(run / "landmarks_pred.npz", **lmp, boxes=checked)
+    np.testing.assert_array_equal(ablate_pose.open_run(run).held_boxes, checked)
+
+
 @pytest.mark.slow
 def test_cli_on_a_trained_tiny_run(tmp_path, capsys):
     """Every part on a real cv_fold run (tiny, one epoch): ablation.json, the table, figures."""
