@@ -210,8 +210,13 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
         box_candidates = f["candidate_boxes"] if "candidate_boxes" in f else None
     state = trained() if trained is not None else train_landmark_net(cfg, ds, points, truth, train_idx, run_dir, progress)
     checked = {}
-    if box_candidates is not None:
-        held_boxes, choice, scores = choose_boxes(ds, points, cfg, truth, state.variables, held, box_candidates)
+    n_boxes = cfg.detector.box_candidates  # a runtime setting: a resumed run may have changed it
+    if box_candidates is not None and n_boxes > 1:
+        if box_candidates.shape[1] < n_boxes:
+            _log.warning("detector.box_candidates is %d, but the detector stage stored %d boxes per image: "
+                         "checking those", n_boxes, box_candidates.shape[1])
+        held_boxes, choice, scores = choose_boxes(ds, points, cfg, truth, state.variables, held,
+                                                  box_candidates[:, :n_boxes])
         checked = {"box_choice": choice, "box_scores": scores}
     boxes = np.array(truth.boxes, copy=True)
     boxes[held] = np.where(box_valid[:, None], held_boxes, truth.boxes[held])
