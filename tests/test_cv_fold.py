@@ -132,6 +132,26 @@ def test_refined_poses_score_against_the_labels(killed_then_resumed):
     assert got["S"] == pytest.approx(m["refined"]["S"])
 
 
+def test_a_resume_with_one_box_candidate_crops_from_the_detectors_top_box(killed_then_resumed, tmp_path):
+    """detector.box_candidates is a runtime setting: set to 1 on a resume after the detector
+    stage (which stored two boxes per image), the landmark net checks nothing."""
+    import shutil
+
+    tmp, args, _, _ = killed_then_resumed
+    run = tmp_path / "run"
+    shutil.copytree(tmp / "run", run)
+    stages = json.loads((run / "stages.json").read_text())
+    kept = {k: v for k, v in stages.items() if k in ("data", "landmarks", "ground_truth", "detector")}
+    (run / "stages.json").write_text(json.dumps(kept))
+    out = args[args.index("--out") + 1]
+    resumed = [a if a != out else str(run) for a in args] + ["--set", "detector.box_candidates=1"]
+    assert cv_fold.main(resumed) == 0
+    with np.load(run / "landmarks_pred.npz") as f, np.load(run / "boxes.npz") as b:
+        assert "box_choice" not in f and b["candidate_boxes"].shape[1] == 2
+        np.testing.assert_array_equal(f["boxes"], b["boxes"])
+    assert "boxes_switched" not in json.loads((run / "metrics.json").read_text())
+
+
 def test_the_net_trained_beside_the_detector_is_the_one_trained_alone(killed_then_resumed):
     """The fixture's run trained the landmark net in a thread beside the detector; trained
     alone (as with --sequential-training) it has the same parameters, bit for bit."""
