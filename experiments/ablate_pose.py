@@ -49,7 +49,7 @@ from jaxpose.pose.sensitivity import landmark_influence
 from jaxpose.pose.tuning import schedule_of, tune_schedule
 from jaxpose.report import figures
 from jaxpose.train.pose_loss import finetune, with_pose
-from jaxpose.train.tasks import detector_task, landmark_errors, landmark_task, predict_all, predict_landmarks
+from jaxpose.train.tasks import detector_boxes, landmark_errors, landmark_task, predict_landmarks
 
 PARTS = ("decoders", "refinement", "finetune", "sensitivity")
 DECODERS = ("argmax_quarter", "dark", "soft_argmax", "soft_argmax_window")
@@ -193,8 +193,7 @@ def _tuning_images(run: Run, settings: AblationConfig) -> dict:
     idx = np.sort(rng.choice(run.train_idx, min(settings.tune_images, len(run.train_idx)), replace=False))
     det, lm = run.nets()
     cfg = run.cfg
-    boxes, _, box_ok = predict_all(detector_task(run.ds, cfg, run.truth), cfg, det, idx,
-                                   cfg.detector.train.batch_size, cfg.detector.train.workers)
+    boxes, _, box_ok = detector_boxes(run.ds, cfg, run.truth, det, idx)
     uv, conf, ok = run.landmarks(cfg, lm, idx, boxes)
     keep = ok & box_ok
     idx, uv, conf = idx[keep], uv[keep], conf[keep]

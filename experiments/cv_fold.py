@@ -72,11 +72,11 @@ from jaxpose.train.loop import train
 from jaxpose.train.tasks import (
     Truth,
     choose_boxes,
+    detector_boxes,
     detector_task,
     ground_truth,
     landmark_errors,
     landmark_task,
-    predict_all,
     predict_landmarks,
 )
 
@@ -148,13 +148,15 @@ def stage_detector(cfg, ds, truth, train_idx, held, run_dir: Path, progress: boo
     run = cfg.detector.train
     state = train(task, run, train_idx, run_dir / "detector", config=sections(cfg, DETECTOR_SECTIONS),
                   resume=True, progress=progress)
-    several = cfg.detector.box_candidates > 1
-    boxes, conf, valid = predict_all(task, cfg, state.variables, held, run.batch_size, run.workers,
-                                     candidates=several)
-    # boxes / confidence: the top peak's; with detector.box_candidates, all of them too (the
-    # landmark net chooses among them once trained).
-    arrays = {"boxes": boxes[:, 0], "confidence": conf[:, 0], "candidate_boxes": boxes,
-              "candidate_confidence": conf} if several else {"boxes": boxes, "confidence": conf}
+    det = cfg.detector
+    several = det.n_boxes > 1
+    boxes, conf, valid = detector_boxes(ds, cfg, truth, state.variables, held, candidates=several)
+    # boxes / confidence: the top peak's; with detector.box_candidates or test_windows, all
+    # of them too (the landmark net chooses among them once trained), with the window
+    # (width, height) each came from.
+    windows = np.repeat(np.array(det.prediction_windows), det.box_candidates, axis=0)
+    arrays = {"boxes": boxes[:, 0], "confidence": conf[:, 0], "candidate_boxes": boxes, "candidate_confidence": conf,
+              "candidate_window": windows} if several else {"boxes": boxes, "confidence": conf}
     if distributed.is_writer():
         atomic_write(run_dir / "boxes.npz", lambda p: np.savez(p, valid=valid, **arrays))
     return {**iou_report(truth.boxes[held][valid], arrays["boxes"][valid]), "skipped_images": int((~valid).sum())}
@@ -203,20 +205,32 @@ class BackgroundTraining:
             _log.exception("the landmark net's training failed as well")
 
 
+def _asked_boxes(windows: np.ndarray, det) -> np.ndarray:
+    """Columns of the stored box candidates (from ``windows``, (width, height) each) that the
+    config asks for: the first ``box_candidates`` of each of its prediction windows."""
+    asked = {tuple(w) for w in det.prediction_windows}
+    rank = [sum(np.array_equal(w, v) for v in windows[:j]) for j, w in enumerate(windows)]
+    return np.array([j for j, w in enumerate(windows) if tuple(w) in asked and rank[j] < det.box_candidates])
+
+
 def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, progress: bool, trained=None) -> dict:
     """``trained()``: the state of a training that ran beside the detector (waits for it)."""
     with np.load(run_dir / "boxes.npz") as f:
         held_boxes, box_valid = f["boxes"], f["valid"]
         box_candidates = f["candidate_boxes"] if "candidate_boxes" in f else None
+        windows = f["candidate_window"] if "candidate_window" in f else None
     state = trained() if trained is not None else train_landmark_net(cfg, ds, points, truth, train_idx, run_dir, progress)
     checked = {}
-    n_boxes = cfg.detector.box_candidates  # a runtime setting: a resumed run may have changed it
-    if box_candidates is not None and n_boxes > 1:
-        if box_candidates.shape[1] < n_boxes:
-            _log.warning("detector.box_candidates is %d, but the detector stage stored %d boxes per image: "
-                         "checking those", n_boxes, box_candidates.shape[1])
+    det = cfg.detector  # its box settings are runtime ones: a resumed run may have changed them
+    if box_candidates is not None and det.n_boxes > 1:
+        if windows is None:  # a run before detector.test_windows: the training window's boxes alone
+            windows = np.tile(det.window, (box_candidates.shape[1], 1))
+        columns = _asked_boxes(windows, det)
+        if len(columns) < det.n_boxes:
+            _log.warning("detector.box_candidates and test_windows ask for %d boxes per image; the detector stage "
+                         "stored %d of them: checking those", det.n_boxes, len(columns))
         held_boxes, choice, scores = choose_boxes(ds, points, cfg, truth, state.variables, held,
-                                                  box_candidates[:, :n_boxes])
+                                                  box_candidates[:, columns])
         checked = {"box_choice": choice, "box_scores": scores}
     boxes = np.array(truth.boxes, copy=True)
     boxes[held] = np.where(box_valid[:, None], held_boxes, truth.boxes[held])

@@ -33,7 +33,9 @@ from jaxpose.metrics import write_submission
 from jaxpose.pose import Correspondences, salmpe
 from jaxpose.train.ensemble import stack_variables
 from jaxpose.train.loop import train
-from jaxpose.train.tasks import Truth, choose_boxes, detector_task, landmark_task, predict_all, predict_landmarks
+from jaxpose.train.tasks import (
+    Truth, choose_boxes, detector_boxes, detector_task, landmark_task, predict_landmarks,
+)
 
 TEST_SPLITS = {"speed": ("test", "real_test"), "speedplus": ("lightbox", "sunlamp")}
 HELD_OUT_LABELS = "test_labels.json"
@@ -79,10 +81,8 @@ def no_labels(n: int, k: int, camera) -> Truth:
 def predict_split(cfg: Config, ds, points, det_vars, lm_vars) -> dict:
     idx = np.arange(len(ds))
     blank = no_labels(len(ds), len(points), ds.camera)
-    det = cfg.detector.train
-    several = cfg.detector.box_candidates > 1
-    boxes, _, box_ok = predict_all(detector_task(ds, cfg, blank), cfg, det_vars, idx, det.batch_size, det.workers, True,
-                                   candidates=several)
+    several = cfg.detector.n_boxes > 1
+    boxes, _, box_ok = detector_boxes(ds, cfg, blank, det_vars, idx, True, candidates=several)
     if several:  # as in the cv_fold run: the landmark net checks the detector's peaks
         boxes = choose_boxes(ds, points, cfg, blank, lm_vars, idx, boxes, ensemble=True)[0]
     uv, conf, ok = predict_landmarks(ds, points, cfg, dataclasses.replace(blank, boxes=boxes), lm_vars, idx, boxes, True,

@@ -58,3 +58,18 @@ def _tiny_nets_fuse_block_outputs(request, monkeypatch):
     if request.module.__name__.endswith("test_models_conv"):
         return
     monkeypatch.setattr(conv, "use_stored", lambda mode: _use_stored(mode) and mode == "stored")
+
+
+# The files that take longest (docs/results.md, "2026-12-17 18:00"), longest first. xdist's
+# workers take whole files (--dist loadfile) in collection order, so a long file collected
+# last is left running on one worker while the other idles; the rest keep their own order.
+_LONGEST_FIRST = (
+    "test_ablate_pose", "test_cv_fold", "test_pose_salmpe", "test_distributed", "test_refine_cli",
+    "test_train_loop", "test_models_hrnet", "test_train_cli", "test_pose_lmpe", "test_pose_sharded",
+    "test_tasks", "test_train_sharding", "test_models_conv",
+)
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))  # stable: each file keeps its order

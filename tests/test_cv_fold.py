@@ -24,8 +24,10 @@ def tiny_args(tmp_path, root):
                 # Two chains of passes: RANSAC gets 2 x 2 candidates per landmark.
                 "heatmaps: {input_size: 64, candidates: 2, first_margin: [1.4, 1.15]}",
                 f"train: {TINY_TRAIN}",
-                # Two boxes per image, which the landmark net checks.
-                f"detector: {{input_size: 64, input_height: 32, loss: softmax_kl, box_candidates: 2, model: {TINY_NET}, "
+                # Two boxes per image from the training window and one from a larger one, which
+                # the landmark net checks.
+                f"detector: {{input_size: 64, input_height: 32, test_windows: [[96, 64]], loss: softmax_kl, "
+                f"box_candidates: 2, model: {TINY_NET}, "
                 f"train: {TINY_TRAIN}}}",
                 "pose: {max_lm_steps: 3}",
             ]
@@ -79,10 +81,11 @@ def test_resumes_at_the_stage_it_reached(killed_then_resumed, capsys):
         np.testing.assert_array_equal(f["uv"], f["candidates_uv"][:, :, 0])
         lm_boxes, choice, box_scores = f["boxes"], f["box_choice"], f["box_scores"]
     with np.load(tmp / "run" / "boxes.npz") as f:
-        assert f["candidate_boxes"].shape == (len(choice), 2, 4)
+        assert f["candidate_boxes"].shape == (len(choice), 4, 4)
+        np.testing.assert_array_equal(f["candidate_window"], [[64, 32], [64, 32], [96, 64], [96, 64]])
         np.testing.assert_array_equal(f["boxes"], f["candidate_boxes"][:, 0])
         np.testing.assert_array_equal(lm_boxes, f["candidate_boxes"][np.arange(len(choice)), choice])
-    assert box_scores.shape == (len(choice), 2) and np.all(np.isfinite(box_scores))
+    assert box_scores.shape == (len(choice), 4) and np.all(np.isfinite(box_scores))
     assert metrics["boxes_switched"] == int((choice > 0).sum())
     assert 0 <= metrics["detection_checked"]["iou_mean"] <= 1
 
@@ -132,9 +135,12 @@ def test_refined_poses_score_against_the_labels(killed_then_resumed):
     assert got["S"] == pytest.approx(m["refined"]["S"])
 
 
-def test_a_resume_with_one_box_candidate_crops_from_the_detectors_top_box(killed_then_resumed, tmp_path):
-    """detector.box_candidates is a runtime setting: set to 1 on a resume after the detector
-    stage (which stored two boxes per image), the landmark net checks nothing."""
+@pytest.mark.parametrize("windows, checked", [("[]", None), ("[[96, 64]]", [0, 2])])
+def test_a_resume_checks_the_stored_boxes_its_settings_ask_for(killed_then_resumed, tmp_path, windows, checked):
+    """detector.box_candidates and test_windows are runtime settings: set to 1 box per window
+    on a resume after the detector stage (which stored two from each of two windows), the
+    landmark net checks the top box of each window asked for; with the training window
+    alone, nothing: the first crops are the detector's top boxes."""
     import shutil
 
     tmp, args, _, _ = killed_then_resumed
@@ -144,12 +150,20 @@ def test_a_resume_with_one_box_candidate_crops_from_the_detectors_top_box(killed
     kept = {k: v for k, v in stages.items() if k in ("data", "landmarks", "ground_truth", "detector")}
     (run / "stages.json").write_text(json.dumps(kept))
     out = args[args.index("--out") + 1]
-    resumed = [a if a != out else str(run) for a in args] + ["--set", "detector.box_candidates=1"]
+    resumed = [a if a != out else str(run) for a in args] + ["--set", "detector.box_candidates=1",
+                                                            "--set", f"detector.test_windows={windows}"]
     assert cv_fold.main(resumed) == 0
+    metrics = json.loads((run / "metrics.json").read_text())
     with np.load(run / "landmarks_pred.npz") as f, np.load(run / "boxes.npz") as b:
-        assert "box_choice" not in f and b["candidate_boxes"].shape[1] == 2
-        np.testing.assert_array_equal(f["boxes"], b["boxes"])
-    assert "boxes_switched" not in json.loads((run / "metrics.json").read_text())
+        assert b["candidate_boxes"].shape[1] == 4
+        if checked is None:
+            assert "box_choice" not in f and "boxes_switched" not in metrics
+            np.testing.assert_array_equal(f["boxes"], b["boxes"])
+        else:
+            assert f["box_scores"].shape == (len(f["boxes"]), len(checked))
+            picked = b["candidate_boxes"][:, checked][np.arange(len(f["boxes"])), f["box_choice"]]
+            np.testing.assert_array_equal(f["boxes"], picked)
+            assert metrics["boxes_switched"] == int((f["box_choice"] > 0).sum())
 
 
 def test_the_net_trained_beside_the_detector_is_the_one_trained_alone(killed_then_resumed):

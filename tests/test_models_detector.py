@@ -39,6 +39,20 @@ def test_ideal_output_decodes_to_the_box_with_zero_loss():
     assert float(detector_loss(out, BOXES.at[1].add(3.0), SIZE, 2.0, 1.0, jnp.array([1.0, 0.0]))) < 1e-10
 
 
+def test_sizes_decode_as_fractions_of_the_training_window():
+    """The same maps from a window twice as wide (detector.test_window): the centres land at
+    twice the pixels, the sizes stay fractions of the training window's width."""
+    out = _ideal_output(BOXES)
+    np.testing.assert_array_equal(decode_boxes(out, SIZE, 6, size_unit=SIZE)[0], decode_boxes(out, SIZE, 6)[0])
+    boxes, conf = decode_boxes(out, 2 * SIZE, radius=6, size_unit=SIZE)
+    # Pixel centres: x in the first window is 2 x + 1/2 in the second.
+    centre, size = (BOXES[:, :2] + BOXES[:, 2:]) + 0.5, BOXES[:, 2:] - BOXES[:, :2]
+    np.testing.assert_allclose(boxes, jnp.concatenate([centre - size / 2, centre + size / 2], 1), atol=0.1)
+    np.testing.assert_array_equal(conf, decode_boxes(out, SIZE, 6)[1])
+    many, _ = decode_box_candidates(out, 2 * SIZE, radius=6, n=2, nms_radius=4, size_unit=SIZE)
+    np.testing.assert_array_equal(many[:, 0], boxes)
+
+
 def test_softmax_centre_loss_is_lowest_at_the_true_centre_and_decodes_there():
     # Logits whose spatial softmax x 2 pi sigma^2 is the Gaussian target: log of the target.
     ideal = _ideal_output(BOXES)
@@ -101,7 +115,16 @@ def test_box_candidates_decode_the_peaks_best_first(background):
 
 
 @pytest.mark.parametrize("field, value", [("box_candidates", 0), ("box_candidates", 1.5), ("box_nms_radius", 0.0),
-                                          ("box_switch_ratio", 0.9), ("box_switch_ratio", float("inf"))])
+                                          ("box_switch_ratio", 0.9), ("box_switch_ratio", float("inf")),
+                                          ("test_windows", ((352, 220),)), ("test_windows", ((352,),)),
+                                          ("test_windows", ((0, 224),))])
 def test_box_candidate_settings_are_checked(field, value):
     with pytest.raises(JaxposeInputError, match=f"detector.{field}"):
         DetectorConfig(**{field: value})
+
+
+def test_the_detector_predicts_at_its_training_window_then_its_test_windows():
+    det = DetectorConfig(input_size=256, input_height=160, box_candidates=3)
+    assert det.prediction_windows == ((256, 160),) and det.n_boxes == 3
+    det = DetectorConfig(input_size=256, input_height=160, box_candidates=3, test_windows=[[352, 224], [384, 224]])
+    assert det.prediction_windows == ((256, 160), (352, 224), (384, 224)) and det.n_boxes == 9

@@ -22,12 +22,13 @@ from jaxpose.heatmaps import (
     softmax_maps,
 )
 from jaxpose.landmarks import landmark_boxes
-from jaxpose.models import detector_maps, init_variables
+from jaxpose.models import decode_boxes, detector_maps, init_variables
 from jaxpose.train.config import DetectorConfig, HeatmapConfig, ModelConfig, TrainConfig
 from jaxpose.train.ensemble import stack_variables
 from jaxpose.train.tasks import (
     choose_boxes,
     config_decoder,
+    detector_boxes,
     detector_task,
     ground_truth,
     landmark_task,
@@ -304,6 +305,38 @@ def test_rectangular_detector_window_letterboxes_the_image_at_its_aspect(tiny):
     # An untrained net's maps are nearly flat: the views differ by ~1e-4, far above float32's.
     np.testing.assert_allclose(conf4, mean.max(axis=(1, 2)), rtol=2e-6)
     assert np.max(np.abs(conf4 / conf - 1)) > 1e-4
+
+
+def test_the_detector_predicts_at_its_test_windows_too(tiny):
+    """detector.test_windows: box_candidates boxes from each further window after the training
+    window's; the image letterboxed into the larger window, its maps decoded with sizes in the
+    training window's units, back to image pixels. The top box stays the training window's."""
+    cfg, ds, truth = tiny
+    det = DetectorConfig(model=TINY, input_size=96, input_height=64, loss="softmax_kl", box_candidates=2)
+    cfg = dataclasses.replace(cfg, detector=det)
+    task = detector_task(ds, cfg, truth)
+    variables = init_variables(task.model, (1, 64, 96, 1), seed=0, scheme="he")
+    idx = np.arange(4)
+    both = dataclasses.replace(cfg, detector=dataclasses.replace(det, test_windows=((192, 128),)))
+    assert both.detector.n_boxes == 4
+    boxes, conf, valid = detector_boxes(ds, both, truth, variables, idx, candidates=True)
+    assert boxes.shape == (4, 4, 4) and conf.shape == (4, 4) and valid.all()
+    own, own_conf, _ = predict_all(task, cfg, variables, idx, 4, 1, candidates=True)
+    np.testing.assert_array_equal(boxes[:, :2], own)
+    np.testing.assert_array_equal(conf[:, :2], own_conf)
+    np.testing.assert_array_equal(detector_boxes(ds, both, truth, variables, idx)[0],
+                                  predict_all(task, cfg, variables, idx, 4, 1)[0])
+    wide = detector_task(ds, both, truth, (192, 128))
+    samples = [wide.sample(i, None) for i in idx]
+    assert wide.window == (192, 128) and samples[0]["image"].shape == (128, 192)
+    A = np.stack([s["affine"] for s in samples])  # image -> window: x_w = a x + b, one a for both axes
+    np.testing.assert_allclose(A[:, :, :2], 2 * np.stack([task.sample(i, None)["affine"] for i in idx])[:, :, :2])
+    out = detector_maps(wide.model.apply(variables, to_input(jnp.stack([s["image"] for s in samples])), train=False),
+                        "softmax_kl", det.sigma)
+    window_boxes, window_conf = decode_boxes(out, 192, det.radius, size_unit=96)
+    expected = (np.asarray(window_boxes) - np.tile(A[:, :, 2], 2)) / A[:, :1, 0]
+    np.testing.assert_allclose(boxes[:, 2], expected, rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(conf[:, 2], window_conf, rtol=1e-6)
 
 
 def test_the_detectors_box_candidates_are_its_top_box_then_lesser_peaks(tiny):

@@ -63,19 +63,20 @@ def detector_maps(out: Float[Array, "b h w 3"], loss: str, sigma: float) -> Floa
 
 
 def decode_boxes(
-    out: Float[Array, "b h w 3"], input_size: int, radius: int
+    out: Float[Array, "b h w 3"], input_size: int, radius: int, size_unit: int | None = None
 ) -> tuple[Float[Array, "b 4"], Float[Array, "b"]]:
     """Boxes in input-window pixels and their confidence (the centre heatmap's peak), from
-    ``detector_maps``; ``input_size`` is the window's width."""
+    ``detector_maps``; ``input_size`` is the window's width, ``size_unit`` the width the
+    sizes are fractions of: the window the net trained at (default: this one)."""
     stride = input_size / out.shape[2]
     centre_hm = soft_argmax(out[..., :1], radius=radius)[:, 0]
-    size = jnp.exp(_sample(out[..., 1:], centre_hm)) * input_size
+    size = jnp.exp(_sample(out[..., 1:], centre_hm)) * (input_size if size_unit is None else size_unit)
     centre = heatmap_to_input(centre_hm, stride)
     return jnp.concatenate([centre - size / 2, centre + size / 2], axis=-1), out[..., 0].max(axis=(1, 2))
 
 
 def decode_box_candidates(
-    out: Float[Array, "b h w 3"], input_size: int, radius: int, n: int, nms_radius: float
+    out: Float[Array, "b h w 3"], input_size: int, radius: int, n: int, nms_radius: float, size_unit: int | None = None
 ) -> tuple[Float[Array, "b n 4"], Float[Array, "b n"]]:
     """``n`` boxes per image and their confidences, best first: box k is ``decode_boxes`` of
     the centre map with a disc of ``nms_radius`` heatmap pixels set to the map's minimum around
@@ -85,7 +86,7 @@ def decode_box_candidates(
     floor = out[..., 0].min(axis=(1, 2), keepdims=True)
     boxes, confs = [], []
     for _ in range(n):
-        b, c = decode_boxes(out, input_size, radius)
+        b, c = decode_boxes(out, input_size, radius, size_unit)
         boxes.append(b)
         confs.append(c)
         top = out[..., 0].reshape(out.shape[0], -1).argmax(-1)

@@ -34,7 +34,7 @@ from typing import NamedTuple
 
 import cv2
 import numpy as np
-from jaxtyping import Bool, Float, Int
+from jaxtyping import Float
 
 from jaxpose.errors import JaxposeInputError
 from jaxpose.pose.validity import validity_checks

@@ -200,10 +200,24 @@ class DetectorConfig:
     # box replaces the top one's where the net's mean confidence on its crop is
     # ``box_switch_ratio`` times higher.
     box_candidates: int = 1
-    box_nms_radius: float = 6.0  # heatmap pixels around an earlier peak that the next skips
+    box_nms_radius: float = 6.0  # heatmap pixels (of the training window) around an earlier peak that the next skips
     box_switch_ratio: float = 2.0
+    # Further windows (width, height, multiples of 32) the detector predicts at, each giving
+    # box_candidates boxes after the training window's, for the landmark net's check. A
+    # larger window shows a small satellite over clouds at more pixels (and a close one at
+    # more than training showed). The net's sizes are fractions of its training window's
+    # width, and are decoded as such.
+    test_windows: tuple[tuple[int, int], ...] = ()
 
     def __post_init__(self):
+        # Lists from Python, not the config loader.
+        object.__setattr__(self, "test_windows", tuple(tuple(w) for w in self.test_windows))
+        for w in self.test_windows:
+            if not (len(w) == 2 and all(isinstance(v, int) and v >= 32 and v % 32 == 0 for v in w)):
+                raise JaxposeInputError(
+                    f"detector.test_windows: each window is [width, height], two positive multiples of 32 (HRNet's "
+                    f"strides); got {list(w)!r}"
+                )
         if self.test_flips not in (1, 2, 4):
             raise JaxposeInputError(f"detector.test_flips must be 1, 2 or 4, got {self.test_flips!r}")
         if not (isinstance(self.box_candidates, int) and self.box_candidates >= 1):
@@ -222,12 +236,22 @@ class DetectorConfig:
         """(width, height) of the detector's input."""
         return (self.input_size, self.input_size if self.input_height is None else self.input_height)
 
+    @property
+    def prediction_windows(self) -> tuple[tuple[int, int], ...]:
+        """The windows the detector predicts at: its training window, then ``test_windows``."""
+        return (self.window,) + self.test_windows
+
+    @property
+    def n_boxes(self) -> int:
+        """Box candidates per image: ``box_candidates`` from each prediction window."""
+        return self.box_candidates * len(self.prediction_windows)
+
 
 # Changing these between a run and its resume does not change the trained weights (conv_path,
 # up2_path, block_outputs: the same maths, up to float rounding).
 RUNTIME_FIELDS = (
     "checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop", "candidates", "candidate_min_ratio",
     "first_margin", "recrop_margin", "chain_rotation_deg", "test_rotations", "test_flips",
-    "box_candidates", "box_nms_radius", "box_switch_ratio",
+    "box_candidates", "box_nms_radius", "box_switch_ratio", "test_windows",
     "conv_path", "up2_path", "block_outputs", "cache_mb",
 )

@@ -173,16 +173,37 @@ def landmark_training(cfg: Config, n_landmarks: int, sample: SampleFn | None = N
     return Task("landmarks", model, hm.input_size, sample, loss, cfg.train.augment, truth, cfg.model.init)
 
 
-def detector_task(ds: PoseDataset, cfg: Config, truth: Truth) -> Task:
-    """The whole image letterboxed into the window; boxes from the landmarks in the window."""
+def detector_task(ds: PoseDataset, cfg: Config, truth: Truth, window: tuple[int, int] | None = None) -> Task:
+    """The whole image letterboxed into the window (the training one; another, for
+    predictions only: the loss stays the training window's); boxes from the landmarks in it."""
     det = cfg.detector
+    window = det.window if window is None else window
     full = np.array([-0.5, -0.5, ds.camera.width - 0.5, ds.camera.height - 0.5])
 
     def sample(i: int, rng: np.random.Generator | None) -> dict:
         jitter = CropJitter() if rng is None else sample_jitter(rng, det.train.augment)
-        return _crop_sample(ds, truth, i, full, det.window, 1.0, jitter)
+        return _crop_sample(ds, truth, i, full, window, 1.0, jitter)
 
-    return detector_training(cfg, sample, truth)
+    task = detector_training(cfg, sample, truth)
+    return task if window == det.window else dataclasses.replace(task, input_size=window[0], input_height=window[1])
+
+
+def detector_boxes(
+    ds: PoseDataset, cfg: Config, truth: Truth, variables: dict, indices: np.ndarray, ensemble: bool = False,
+    candidates: bool = False,
+):
+    """(boxes, confidences, valid) of ``indices`` in full-image pixels: the top box at the
+    training window ((n, 4), (n,)); with ``candidates``, ``detector.box_candidates`` boxes from
+    each of ``detector.prediction_windows`` in turn ((n, n_boxes, 4), (n, n_boxes); box 0 is
+    the top box)."""
+    det = cfg.detector
+    run = det.train
+    if not candidates:
+        return predict_all(detector_task(ds, cfg, truth), cfg, variables, indices, run.batch_size, run.workers, ensemble)
+    per_window = [predict_all(detector_task(ds, cfg, truth, w), cfg, variables, indices, run.batch_size, run.workers,
+                              ensemble, candidates=True) for w in det.prediction_windows]
+    boxes, conf = (np.concatenate([r[i] for r in per_window], axis=1) for i in (0, 1))
+    return boxes, conf, np.logical_and.reduce([r[2] for r in per_window])
 
 
 def detector_training(cfg: Config, sample: SampleFn | None = None, truth: Truth | None = None) -> Task:
@@ -203,16 +224,19 @@ def predictor(task: Task, cfg: Config, ensemble: bool = False, candidates: bool 
     ``detector.box_candidates`` boxes per image ((b, n, 4) and (b, n); see
     ``decode_box_candidates``)."""
     det = cfg.detector
+    # The detector's sizes are fractions of its training window's width, its peaks' spacing
+    # is in that window's heatmap pixels: both scaled to the window it predicts at.
+    scale = task.input_size / det.input_size
     return _predictor(
         task.name, task.model, task.input_size, cfg.heatmaps, det.radius, det.loss, det.sigma, det.test_flips,
-        det.box_candidates if candidates else 1, det.box_nms_radius, ensemble, candidates,
+        det.box_candidates if candidates else 1, det.box_nms_radius * scale, det.input_size, ensemble, candidates,
     )
 
 
 @functools.lru_cache(maxsize=8)
 def _predictor(
     name: str, model: nn.Module, input_size: int, hm: HeatmapConfig, radius: int, det_loss: str, det_sigma: float,
-    det_flips: int, n_boxes: int, box_nms_radius: float, ensemble: bool, candidates: bool,
+    det_flips: int, n_boxes: int, box_nms_radius: float, size_unit: int, ensemble: bool, candidates: bool,
 ):
     """Cached on what the prediction depends on: crops from other boxes reuse the compilation."""
 
@@ -250,9 +274,9 @@ def _predictor(
         def predict(variables, images, affines):
             out = forward(variables, images)
             if not candidates:
-                boxes, conf = decode_boxes(out, input_size, radius)
+                boxes, conf = decode_boxes(out, input_size, radius, size_unit)
             else:
-                boxes, conf = decode_box_candidates(out, input_size, radius, n_boxes, box_nms_radius)
+                boxes, conf = decode_box_candidates(out, input_size, radius, n_boxes, box_nms_radius, size_unit)
             # Evaluation crops are not rotated, so the box stays axis-aligned in the image.
             corners = apply_affine(invert_affine(affines)[:, None] if candidates else invert_affine(affines),
                                    boxes.reshape(*boxes.shape[:-1], 2, 2))
