@@ -210,14 +210,21 @@ class DetectorConfig:
     test_windows: tuple[tuple[int, int], ...] = ()
 
     def __post_init__(self):
-        # Lists from Python, not the config loader.
-        object.__setattr__(self, "test_windows", tuple(tuple(w) for w in self.test_windows))
-        for w in self.test_windows:
-            if not (len(w) == 2 and all(isinstance(v, int) and v >= 32 and v % 32 == 0 for v in w)):
-                raise JaxposeInputError(
-                    f"detector.test_windows: each window is [width, height], two positive multiples of 32 (HRNet's "
-                    f"strides); got {list(w)!r}"
-                )
+        try:  # lists from Python, not the config loader
+            windows = tuple(tuple(w) for w in self.test_windows)
+        except TypeError:
+            windows = None
+        if windows is None or not all(
+            len(w) == 2 and all(isinstance(v, int) and v >= 32 and v % 32 == 0 for v in w) for w in windows
+        ):
+            raise JaxposeInputError(
+                f"detector.test_windows: a list of windows, each [width, height], two positive multiples of 32 "
+                f"(HRNet's strides); got {self.test_windows!r}"
+            )
+        if len(set(windows)) < len(windows) or self.window in windows:
+            raise JaxposeInputError(f"detector.test_windows {[list(w) for w in windows]}: a window repeats, or is "
+                                    f"the training window {list(self.window)}")
+        object.__setattr__(self, "test_windows", windows)
         if self.test_flips not in (1, 2, 4):
             raise JaxposeInputError(f"detector.test_flips must be 1, 2 or 4, got {self.test_flips!r}")
         if not (isinstance(self.box_candidates, int) and self.box_candidates >= 1):

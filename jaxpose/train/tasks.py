@@ -226,10 +226,10 @@ def predictor(task: Task, cfg: Config, ensemble: bool = False, candidates: bool 
     det = cfg.detector
     # The detector's sizes are fractions of its training window's width, its peaks' spacing
     # is in that window's heatmap pixels: both scaled to the window it predicts at.
-    scale = task.input_size / det.input_size
+    nms_radius = det.box_nms_radius * task.input_size / det.input_size if task.name == "detector" else det.box_nms_radius
     return _predictor(
         task.name, task.model, task.input_size, cfg.heatmaps, det.radius, det.loss, det.sigma, det.test_flips,
-        det.box_candidates if candidates else 1, det.box_nms_radius * scale, det.input_size, ensemble, candidates,
+        det.box_candidates if candidates else 1, nms_radius, det.input_size, ensemble, candidates,
     )
 
 
