@@ -60,7 +60,7 @@ def _tiny_nets_fuse_block_outputs(request, monkeypatch):
     monkeypatch.setattr(conv, "use_stored", lambda mode: _use_stored(mode) and mode == "stored")
 
 
-# The files that take longest (docs/results.md, "2026-12-17 18:00"), longest first. xdist's
+# The files that take longest (docs/results.md, "2026-12-17 18:50"), longest first. xdist's
 # workers take whole files (--dist loadfile) in collection order, so a long file collected
 # last is left running on one worker while the other idles; the rest keep their own order.
 _LONGEST_FIRST = (

@@ -40,7 +40,7 @@ def test_ideal_output_decodes_to_the_box_with_zero_loss():
 
 
 def test_sizes_decode_as_fractions_of_the_training_window():
-    """The same maps from a window twice as wide (detector.test_window): the centres land at
+    """The same maps from a window twice as wide (detector.test_windows): the centres land at
     twice the pixels, the sizes stay fractions of the training window's width."""
     out = _ideal_output(BOXES)
     np.testing.assert_array_equal(decode_boxes(out, SIZE, 6, size_unit=SIZE)[0], decode_boxes(out, SIZE, 6)[0])
