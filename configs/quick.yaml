@@ -159,7 +159,7 @@ detector:
   # Four more boxes from the frame at 352x224 (1.375x the training window): a satellite of
   # 40-70 px over clouds, which the training window's top four peaks miss, is found there
   # (images under IoU 0.1 after the check, fold 1 / fold 2: 11 -> 8 / 15 -> 10; mean S after
-  # SA-LMPE 0.220 -> 0.204 / 0.207 -> 0.182). The larger window alone does worse on close
+  # SA-LMPE 0.220 -> 0.207 / 0.207 -> 0.182). The larger window alone does worse on close
   # satellites (S_T > 1: 5 -> 12 / 4 -> 9). (docs/results.md: "2026-12-17 18:40")
   test_windows: [[352, 224]]
   loss: softmax_kl

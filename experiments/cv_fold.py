@@ -37,6 +37,7 @@ writes every file, the others wait for it between stages (``--barrier-timeout``)
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
 import json
 import logging
@@ -208,9 +209,14 @@ class BackgroundTraining:
 def _asked_boxes(windows: np.ndarray, det) -> np.ndarray:
     """Columns of the stored box candidates (from ``windows``, (width, height) each) that the
     config asks for: the first ``box_candidates`` of each of its prediction windows."""
-    asked = {tuple(w) for w in det.prediction_windows}
-    rank = [sum(np.array_equal(w, v) for v in windows[:j]) for j, w in enumerate(windows)]
-    return np.array([j for j, w in enumerate(windows) if tuple(w) in asked and rank[j] < det.box_candidates])
+    asked = set(det.prediction_windows)
+    seen = collections.Counter()  # boxes of each window so far
+    columns = []
+    for j, w in enumerate(map(tuple, windows.tolist())):
+        if w in asked and seen[w] < det.box_candidates:
+            columns.append(j)
+        seen[w] += 1
+    return np.array(columns)
 
 
 def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, progress: bool, trained=None) -> dict:
