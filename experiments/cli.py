@@ -22,6 +22,9 @@ def parse_args(parser: argparse.ArgumentParser, argv: list[str] | None = None) -
     # Importing orbax already gave the root logger a WARNING-level handler (absl): let the
     # package's own INFO records (cache, compile counts, first step) through it.
     logging.getLogger("jaxpose").setLevel(logging.INFO)
+    # Orbax reports every checkpoint save at INFO through absl: ~800 lines in one cv_fold run,
+    # between the progress bars. Its warnings and errors still show.
+    logging.getLogger("absl").setLevel(logging.WARNING)
     compilation.configure(args)
     return args
 

@@ -51,6 +51,29 @@ def test_flags_choose_the_folder_or_turn_the_cache_off(tmp_path, monkeypatch):
         _parse(["--compile-cache", "x", "--no-compile-cache"])
 
 
+def test_entry_points_log_the_package_at_info_and_orbax_only_from_warning(monkeypatch):
+    """Every command's logging (experiments.cli.parse_args): the package's own INFO records show,
+    orbax's per-checkpoint INFO records (through absl) do not, its warnings do."""
+    import logging
+
+    from experiments import cli
+
+    monkeypatch.setenv(compilation.ENV, jax.config.jax_compilation_cache_dir)  # the suite's cache
+    root, absl = logging.getLogger(), logging.getLogger("absl")
+    levels = root.level, absl.level
+    try:
+        # As in a command's process, where basicConfig sets the root logger to INFO (under
+        # pytest the root already has handlers, so basicConfig leaves its level alone).
+        root.setLevel(logging.INFO)
+        absl.setLevel(logging.NOTSET)
+        cli.parse_args(argparse.ArgumentParser(), [])
+        assert logging.getLogger("jaxpose.train").isEnabledFor(logging.INFO)
+        assert not absl.isEnabledFor(logging.INFO) and absl.isEnabledFor(logging.WARNING)
+    finally:
+        root.setLevel(levels[0])
+        absl.setLevel(levels[1])
+
+
 COUNTER_SCRIPT = """
 import json
 import jax, jax.numpy as jnp, numpy as np
