@@ -151,7 +151,7 @@ def stage_detector(cfg, ds, truth, train_idx, held, run_dir: Path, progress: boo
                   resume=True, progress=progress)
     det = cfg.detector
     several = det.n_boxes > 1
-    boxes, conf, valid = detector_boxes(ds, cfg, truth, state.variables, held, candidates=several)
+    boxes, conf, valid = detector_boxes(ds, cfg, truth, state.variables, held, candidates=several, progress=progress)
     # boxes / confidence: the top peak's; with detector.box_candidates or test_windows, all
     # of them too (the landmark net chooses among them once trained), with the window
     # (width, height) each came from.
@@ -236,12 +236,13 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
             _log.warning("detector.box_candidates and test_windows ask for %d boxes per image; the detector stage "
                          "stored %d of them: checking those", det.n_boxes, len(columns))
         held_boxes, choice, scores = choose_boxes(ds, points, cfg, truth, state.variables, held,
-                                                  box_candidates[:, columns])
+                                                  box_candidates[:, columns], progress=progress)
         checked = {"box_choice": choice, "box_scores": scores}
     boxes = np.array(truth.boxes, copy=True)
     boxes[held] = np.where(box_valid[:, None], held_boxes, truth.boxes[held])
     candidates = cfg.heatmaps.points_per_landmark > 1
-    uv, conf, valid = predict_landmarks(ds, points, cfg, truth, state.variables, held, boxes, candidates=candidates)
+    uv, conf, valid = predict_landmarks(ds, points, cfg, truth, state.variables, held, boxes, candidates=candidates,
+                                        progress=progress)
     valid &= box_valid
     # uv / confidence: the decoder's point per landmark; with candidates, all of them too.
     arrays = {"uv": uv[:, :, 0], "confidence": conf[:, :, 0], "candidates_uv": uv, "candidates_confidence": conf} \

@@ -78,15 +78,15 @@ def no_labels(n: int, k: int, camera) -> Truth:
     return Truth(uv=np.zeros((n, k, 2)), visible=np.zeros((n, k), bool), boxes=np.tile(full, (n, 1)))
 
 
-def predict_split(cfg: Config, ds, points, det_vars, lm_vars) -> dict:
+def predict_split(cfg: Config, ds, points, det_vars, lm_vars, progress: bool = True) -> dict:
     idx = np.arange(len(ds))
     blank = no_labels(len(ds), len(points), ds.camera)
     several = cfg.detector.n_boxes > 1
-    boxes, _, box_ok = detector_boxes(ds, cfg, blank, det_vars, idx, True, candidates=several)
+    boxes, _, box_ok = detector_boxes(ds, cfg, blank, det_vars, idx, True, candidates=several, progress=progress)
     if several:  # as in the cv_fold run: the landmark net checks the detector's peaks
-        boxes = choose_boxes(ds, points, cfg, blank, lm_vars, idx, boxes, ensemble=True)[0]
+        boxes = choose_boxes(ds, points, cfg, blank, lm_vars, idx, boxes, ensemble=True, progress=progress)[0]
     uv, conf, ok = predict_landmarks(ds, points, cfg, dataclasses.replace(blank, boxes=boxes), lm_vars, idx, boxes, True,
-                                     candidates=cfg.heatmaps.points_per_landmark > 1)
+                                     candidates=cfg.heatmaps.points_per_landmark > 1, progress=progress)
     # As in the cv_fold run: RANSAC on the candidates within the boxes' depth range, then
     # SA-LMPE on the points RANSAC chose, within the same range.
     init, chosen_conf, depth = cv_fold.initial_poses(cfg, ds.camera, points, uv, conf, boxes)
@@ -95,7 +95,7 @@ def predict_split(cfg: Config, ds, points, det_vars, lm_vars) -> dict:
     return {"q": np.asarray(res.q), "t": np.asarray(res.t), "readable": ok & box_ok, "valid": np.asarray(res.valid)}
 
 
-def run(run_dir: Path, out: Path) -> dict:
+def run(run_dir: Path, out: Path, progress: bool = True) -> dict:
     dirs = fold_dirs(run_dir)
     cfg = fold_config(dirs[0])
     root = Path(cfg.data.root)
@@ -112,7 +112,7 @@ def run(run_dir: Path, out: Path) -> dict:
         except JaxposeInputError as e:
             log.info("no %s split: %s", split, e)
             continue
-        pred = predict_split(cfg, ds, points, det_vars, lm_vars)
+        pred = predict_split(cfg, ds, points, det_vars, lm_vars, progress)
         names += ds.filenames
         qs.append(pred["q"])
         ts.append(pred["t"])
@@ -139,10 +139,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--run", required=True, help="a cv_fold run folder (one fold, or --fold all)")
     parser.add_argument("--out", default=None, help="submission CSV (default: <run>/submission.csv)")
+    parser.add_argument("--no-progress", action="store_true", help="hide the prediction passes' progress bars")
     args = parse_args(parser, argv)
     jax.config.update("jax_enable_x64", True)
     run_dir = Path(args.run)
-    return run_and_report(lambda: run(run_dir, Path(args.out) if args.out else run_dir / "submission.csv"))
+    out = Path(args.out) if args.out else run_dir / "submission.csv"
+    return run_and_report(lambda: run(run_dir, out, not args.no_progress))
 
 
 if __name__ == "__main__":

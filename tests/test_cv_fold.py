@@ -250,7 +250,7 @@ def test_predict_test_writes_and_scores_the_submission(killed_then_resumed):
 def test_predict_test_needs_a_finished_run(tmp_path, capsys):
     from experiments import predict_test
 
-    assert predict_test.main(["--run", str(tmp_path)]) == 2
+    assert predict_test.main(["--run", str(tmp_path), "--no-progress"]) == 2
     assert "no finished cv_fold run" in capsys.readouterr().err
 
 

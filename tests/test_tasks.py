@@ -210,7 +210,7 @@ def test_recrop_predicts_again_around_the_box_of_the_previous_landmarks(tiny, fi
         assert not np.allclose(first_boxes, np.asarray(plain_boxes), atol=1e-3)
 
 
-def test_chains_of_passes_give_their_candidates_side_by_side(tiny):
+def test_chains_of_passes_give_their_candidates_side_by_side(tiny, capsys):
     cfg, ds, truth = tiny
     cfg = _with_heatmaps(cfg, candidates=2, first_margin=(1.6, 1.15))
     assert cfg.heatmaps.points_per_landmark == 4
@@ -218,9 +218,13 @@ def test_chains_of_passes_give_their_candidates_side_by_side(tiny):
     variables = init_variables(task.model, (1, 64, 64, 1), seed=0, scheme="he")
     idx = np.arange(len(ds))
     boxes = truth.boxes + np.array([6.0, -4.0, 6.0, -4.0])
-    uv, conf, valid = predict_landmarks(ds, TANGO_LANDMARKS, cfg, truth, variables, idx, boxes, candidates=True)
+    uv, conf, valid = predict_landmarks(ds, TANGO_LANDMARKS, cfg, truth, variables, idx, boxes, candidates=True,
+                                        progress=True)
     assert uv.shape == (len(ds), len(TANGO_LANDMARKS), 4, 2) and conf.shape == uv.shape[:3]
-    # Each chain as a run of its own margin alone.
+    bars = capsys.readouterr().err  # one progress bar per pass, named
+    passes = 1 + cfg.heatmaps.recrop
+    assert all(f"landmarks, chain {c}/2, pass {p}/{passes}" in bars for c in (1, 2) for p in range(1, passes + 1)), bars
+    # Each chain as a run of its own margin alone (no progress bars: the same points).
     for chain, margin in enumerate((1.6, 1.15)):
         alone = predict_landmarks(ds, TANGO_LANDMARKS, _with_heatmaps(cfg, first_margin=margin), truth, variables, idx,
                                   boxes, candidates=True)
@@ -307,7 +311,7 @@ def test_rectangular_detector_window_letterboxes_the_image_at_its_aspect(tiny):
     assert np.max(np.abs(conf4 / conf - 1)) > 1e-4
 
 
-def test_the_detector_predicts_at_its_test_windows_too(tiny):
+def test_the_detector_predicts_at_its_test_windows_too(tiny, capsys):
     """detector.test_windows: box_candidates boxes from each further window after the training
     window's; the image letterboxed into the larger window, its maps decoded with sizes in the
     training window's units, back to image pixels. The top box stays the training window's."""
@@ -319,8 +323,10 @@ def test_the_detector_predicts_at_its_test_windows_too(tiny):
     idx = np.arange(4)
     both = dataclasses.replace(cfg, detector=dataclasses.replace(det, test_windows=((192, 128),)))
     assert both.detector.n_boxes == 4
-    boxes, conf, valid = detector_boxes(ds, both, truth, variables, idx, candidates=True)
+    boxes, conf, valid = detector_boxes(ds, both, truth, variables, idx, candidates=True, progress=True)
     assert boxes.shape == (4, 4, 4) and conf.shape == (4, 4) and valid.all()
+    bars = capsys.readouterr().err
+    assert "detector boxes at 96x64" in bars and "detector boxes at 192x128" in bars, bars
     own, own_conf, _ = predict_all(task, cfg, variables, idx, 4, 1, candidates=True)
     np.testing.assert_array_equal(boxes[:, :2], own)
     np.testing.assert_array_equal(conf[:, :2], own_conf)
@@ -353,7 +359,7 @@ def test_the_detectors_box_candidates_are_its_top_box_then_lesser_peaks(tiny):
     assert np.all(np.diff(conf, axis=1) <= 1e-7)  # each peak's map holds less than the one before
 
 
-def test_the_landmark_net_checks_the_detectors_box_candidates(tiny):
+def test_the_landmark_net_checks_the_detectors_box_candidates(tiny, capsys):
     """Candidate k's score is the net's mean confidence on a one-view first crop of it; the
     choice switches from candidate 0 where another scores box_switch_ratio times higher."""
     cfg, ds, truth = tiny
@@ -364,7 +370,9 @@ def test_the_landmark_net_checks_the_detectors_box_candidates(tiny):
     shifted = truth.boxes + np.array([40.0, 20.0, 40.0, 20.0])
     cands = np.stack([truth.boxes[idx], shifted[idx], truth.boxes[idx]], 1)
     switch = lambda ratio: dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, box_switch_ratio=ratio))  # noqa: E731
-    boxes, choice, scores = choose_boxes(ds, TANGO_LANDMARKS, switch(1.0), truth, variables, idx, cands)
+    boxes, choice, scores = choose_boxes(ds, TANGO_LANDMARKS, switch(1.0), truth, variables, idx, cands, progress=True)
+    bars = capsys.readouterr().err
+    assert all(f"box check {k}/3" in bars for k in (1, 2, 3)), bars
     one_view = _with_heatmaps(cfg, test_rotations=1)
     for k, rows in enumerate((truth.boxes, shifted)):
         crop = landmark_task(ds, TANGO_LANDMARKS, one_view, truth, boxes=rows, margin=1.4)

@@ -16,9 +16,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int, UInt8
+from tqdm import tqdm
 
 from jaxpose.data import PoseDataset, in_frame
 from jaxpose.data.crops import CropJitter, apply_affine, invert_affine, jittered_affine, sample_jitter, warp_crop
+from jaxpose.distributed import is_writer
 from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry import Camera
 from jaxpose.heatmaps import (
@@ -190,18 +192,23 @@ def detector_task(ds: PoseDataset, cfg: Config, truth: Truth, window: tuple[int,
 
 def detector_boxes(
     ds: PoseDataset, cfg: Config, truth: Truth, variables: dict, indices: np.ndarray, ensemble: bool = False,
-    candidates: bool = False,
+    candidates: bool = False, progress: bool = False,
 ):
     """(boxes, confidences, valid) of ``indices`` in full-image pixels: the top box at the
     training window ((n, 4), (n,)); with ``candidates``, ``detector.box_candidates`` boxes from
     each of ``detector.prediction_windows`` in turn ((n, n_boxes, 4), (n, n_boxes); box 0 is
-    the top box)."""
+    the top box). ``progress``: a bar per window."""
     det = cfg.detector
     run = det.train
+
+    def bar(w):
+        return f"detector boxes at {w[0]}x{w[1]}" if progress else None
+
     if not candidates:
-        return predict_all(detector_task(ds, cfg, truth), cfg, variables, indices, run.batch_size, run.workers, ensemble)
+        return predict_all(detector_task(ds, cfg, truth), cfg, variables, indices, run.batch_size, run.workers, ensemble,
+                           progress=bar(det.window))
     per_window = [predict_all(detector_task(ds, cfg, truth, w), cfg, variables, indices, run.batch_size, run.workers,
-                              ensemble, candidates=True) for w in det.prediction_windows]
+                              ensemble, candidates=True, progress=bar(w)) for w in det.prediction_windows]
     boxes, conf = (np.concatenate([r[i] for r in per_window], axis=1) for i in (0, 1))
     return boxes, conf, np.logical_and.reduce([r[2] for r in per_window])
 
@@ -311,13 +318,16 @@ def view_mean(maps_fn: Callable[[Array], Array], images: UInt8[Array, "b h w"], 
 
 def predict_all(
     task: Task, cfg: Config, variables: dict, indices: np.ndarray, batch_size: int, workers: int,
-    ensemble: bool = False, candidates: bool = False,
+    ensemble: bool = False, candidates: bool = False, progress: str | None = None,
 ):
     """(predictions, confidences, valid) for ``indices``, un-augmented, in full-image pixels;
-    ``valid`` is False for images that could not be read (their rows are meaningless)."""
+    ``valid`` is False for images that could not be read (their rows are meaningless).
+    ``progress``: the label of a progress bar over the batches (None: no bar)."""
     predict = predictor(task, cfg, ensemble, candidates)
     preds, confs, valid = [], [], []
-    for _, arrays in evaluation_batches(task.sample, indices, batch_size, workers):
+    batches = tqdm(evaluation_batches(task.sample, indices, batch_size, workers), total=-(-len(indices) // batch_size),
+                   desc=progress, unit="batch", leave=False, disable=progress is None or not is_writer())
+    for _, arrays in batches:
         p, c = predict(variables, arrays["image"], arrays["affine"])
         preds.append(np.asarray(p))
         confs.append(np.asarray(c))
@@ -327,13 +337,13 @@ def predict_all(
 
 def choose_boxes(
     ds: PoseDataset, points: np.ndarray, cfg: Config, truth: Truth, variables: dict, indices: np.ndarray,
-    candidates: Float[np.ndarray, "n c 4"], ensemble: bool = False,
+    candidates: Float[np.ndarray, "n c 4"], ensemble: bool = False, progress: bool = False,
 ) -> tuple[Float[np.ndarray, "n 4"], Int[np.ndarray, "n"], Float[np.ndarray, "n c"]]:
     """(boxes, choice, scores) of ``indices`` from the detector's ``candidates`` (best first):
     each candidate's score is the landmark net's mean confidence over its landmarks on an
     upright first crop (the first chain's margin, one view: a check, not the measurement);
     a candidate replaces candidate 0 where it scores ``detector.box_switch_ratio`` times
-    higher (the net sees no satellite on a crop of clouds)."""
+    higher (the net sees no satellite on a crop of clouds). ``progress``: a bar per candidate."""
     margin = cfg.heatmaps.chain_margins[0]
     one_view = dataclasses.replace(cfg, heatmaps=dataclasses.replace(cfg.heatmaps, test_rotations=1))
     scores, readable = [], []
@@ -342,7 +352,7 @@ def choose_boxes(
         boxes[indices] = candidates[:, k]
         task = landmark_task(ds, points, one_view, truth, boxes=boxes, margin=margin)
         _, conf, valid = predict_all(task, one_view, variables, indices, cfg.train.batch_size, cfg.train.workers,
-                                     ensemble)
+                                     ensemble, progress=f"box check {k + 1}/{candidates.shape[1]}" if progress else None)
         scores.append(conf.mean(-1))
         readable.append(valid)
     scores = np.stack(scores, 1)
@@ -363,6 +373,7 @@ def predict_landmarks(
     boxes: np.ndarray,
     ensemble: bool = False,
     candidates: bool = False,
+    progress: bool = False,
 ):
     """(uv, confidence, valid) of ``indices``. Each chain of passes (one per value of
     ``heatmaps.first_margin``) crops that margin around ``boxes`` (rows of the whole dataset),
@@ -371,15 +382,16 @@ def predict_landmarks(
     With ``candidates``, the last pass of each chain gives ``heatmaps.candidates`` points per
     landmark, the chains' side by side (uv (n, k, points_per_landmark, 2), confidence (n, k,
     points_per_landmark); candidate 0 is the first chain's decoder point). Without, one point
-    per landmark, which needs a single chain."""
+    per landmark, which needs a single chain. ``progress``: a bar per pass."""
     chains = cfg.heatmaps.chain_margins
     if not candidates and len(chains) > 1:
         raise JaxposeInputError(
             f"heatmaps.first_margin {list(chains)}: each chain of passes gives its own point per landmark; "
             "predict them as candidates, or give one margin"
         )
-    results = [_predict_chain(ds, points, cfg, truth, variables, indices, boxes, first, turn, ensemble, candidates)
-               for first, turn in zip(chains, cfg.heatmaps.chain_rotations)]
+    results = [_predict_chain(ds, points, cfg, truth, variables, indices, boxes, first, turn, ensemble, candidates,
+                              f"landmarks, chain {c + 1}/{len(chains)}" if progress else None)
+               for c, (first, turn) in enumerate(zip(chains, cfg.heatmaps.chain_rotations))]
     if len(results) == 1:
         return results[0]
     uv, conf = (np.concatenate([r[i] for r in results], axis=2) for i in (0, 1))
@@ -389,9 +401,10 @@ def predict_landmarks(
 def _predict_chain(
     ds: PoseDataset, points: np.ndarray, cfg: Config, truth: Truth, variables: dict, indices: np.ndarray,
     boxes: np.ndarray, first_margin: float, rotation_deg: float, ensemble: bool, candidates: bool,
+    progress: str | None,
 ):
     """One chain of ``predict_landmarks``: its first pass crops ``first_margin``, every pass's
-    crops are turned by ``rotation_deg``."""
+    crops are turned by ``rotation_deg``; ``progress``: the chain's label for a bar per pass."""
     boxes = np.array(boxes, dtype=np.float64, copy=True)
     passes = 1 + cfg.heatmaps.recrop
     for p in range(passes):
@@ -402,7 +415,8 @@ def _predict_chain(
         task = landmark_task(ds, points, cfg, truth, boxes=boxes, margin=margin, rotation_deg=rotation_deg)
         last = candidates and p == passes - 1
         uv, conf, valid = predict_all(
-            task, cfg, variables, indices, cfg.train.batch_size, cfg.train.workers, ensemble, candidates=last
+            task, cfg, variables, indices, cfg.train.batch_size, cfg.train.workers, ensemble, candidates=last,
+            progress=progress and f"{progress}, pass {p + 1}/{passes}",
         )
     return uv, conf, valid
 
