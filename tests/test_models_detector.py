@@ -74,7 +74,8 @@ def test_rectangular_window_output_shape():
     assert y.shape == (1, 16, 24, 3)
 
 
-@pytest.mark.parametrize("field, value", [("input_size", 100), ("input_height", 48), ("input_height", 0)])
+@pytest.mark.parametrize("field, value", [("input_size", 100), ("input_height", 48), ("input_height", 0),
+                                          ("input_size", 256.0), ("input_height", "160"), ("input_size", True)])
 def test_detector_window_must_be_a_multiple_of_32(field, value):
     with pytest.raises(JaxposeInputError, match=f"detector.{field} must be a positive multiple of 32"):
         DetectorConfig(**{field: value})

@@ -8,7 +8,7 @@ import math
 from typing import Literal
 
 from jaxpose.errors import JaxposeInputError
-from jaxpose.models.hrnet import check_head_channels, check_upsample
+from jaxpose.models.hrnet import INPUT_MULTIPLE, check_head_channels, check_upsample
 
 
 
@@ -176,6 +176,12 @@ class TrainConfig:
     log_every: int = 20  # steps between JSONL records
 
 
+def _input_side(value) -> bool:
+    """A side HRNet takes: a positive integer multiple of its total stride (a float such as
+    256.0 from a hand-edited config would pass the arithmetic and fail at the first reshape)."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= INPUT_MULTIPLE and value % INPUT_MULTIPLE == 0
+
+
 @dataclasses.dataclass(frozen=True)
 class DetectorConfig:
     model: ModelConfig = ModelConfig(width=18, head="quarter")
@@ -210,16 +216,19 @@ class DetectorConfig:
     test_windows: tuple[tuple[int, int], ...] = ()
 
     def __post_init__(self):
+        for key in ("input_size", "input_height"):
+            value = getattr(self, key)
+            if value is not None and not _input_side(value):
+                raise JaxposeInputError(f"detector.{key} must be a positive multiple of {INPUT_MULTIPLE} (HRNet's "
+                                        f"strides), got {value!r}")
         try:  # lists from Python, not the config loader
             windows = tuple(tuple(w) for w in self.test_windows)
         except TypeError:
             windows = None
-        if windows is None or not all(
-            len(w) == 2 and all(isinstance(v, int) and v >= 32 and v % 32 == 0 for v in w) for w in windows
-        ):
+        if windows is None or not all(len(w) == 2 and all(map(_input_side, w)) for w in windows):
             raise JaxposeInputError(
-                f"detector.test_windows: a list of windows, each [width, height], two positive multiples of 32 "
-                f"(HRNet's strides); got {self.test_windows!r}"
+                f"detector.test_windows: a list of windows, each [width, height], two positive multiples of "
+                f"{INPUT_MULTIPLE} (HRNet's strides); got {self.test_windows!r}"
             )
         if len(set(windows)) < len(windows) or self.window in windows:
             raise JaxposeInputError(f"detector.test_windows {[list(w) for w in windows]}: a window repeats, or is "
@@ -233,10 +242,6 @@ class DetectorConfig:
             raise JaxposeInputError(f"detector.box_nms_radius must be positive, got {self.box_nms_radius!r}")
         if not (self.box_switch_ratio >= 1 and math.isfinite(self.box_switch_ratio)):
             raise JaxposeInputError(f"detector.box_switch_ratio must be finite and >= 1, got {self.box_switch_ratio!r}")
-        for key in ("input_size", "input_height"):
-            value = getattr(self, key)
-            if value is not None and not (value >= 32 and value % 32 == 0):
-                raise JaxposeInputError(f"detector.{key} must be a positive multiple of 32 (HRNet's strides), got {value!r}")
 
     @property
     def window(self) -> tuple[int, int]:
