@@ -42,6 +42,13 @@ model:
   # 20 epochs, fold 1, ground-truth boxes: 8.9 px median with He, 12.8 px with the official init.
   # (docs/results.md: "first probes of the quick config")
   init: he
+  # 1x1 convs as matmuls on the CPU backend (XLA's own convs elsewhere): the same maths, rounded
+  # differently. AMD 2-core VM, both nets from scratch: the training stages 2102 / 2159 s on
+  # folds 1 / 2 against 2851 s on fold 1 (1.32-1.36x; whole fold 35.5 / 36.5 against 49.3
+  # min); mean S after SA-LMPE 0.207 -> 0.222 and 0.182 -> 0.204 (the landmark net alone on
+  # fold 1's detector: 0.192), ~1 sigma of the flips' count between two roundings.
+  # (docs/results.md: "2026-12-17 22:20", "2026-12-17 23:50")
+  conv_path: auto
 heatmaps:
   input_size: 128
   # A tighter crop puts more heatmap pixels on the satellite (the scale jitter, 0.75-1.25, still
@@ -135,6 +142,7 @@ detector:
     stage_blocks: [1, 1, 1]
     head: quarter
     init: he
+    conv_path: auto  # as the landmark net's
   # The 960x600 frame at its own aspect (no letterbox padding), at 0.27x, with the centre map as
   # a spatial-softmax distribution (one centre per image) and the size term at weight 1 (the KL
   # is of order one, unlike the per-pixel MSE the earlier weights were tuned against). Fold 1,

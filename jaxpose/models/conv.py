@@ -7,8 +7,8 @@ the ~2 s step under load). A 1x1, stride-1 convolution is a matmul over the chan
 ``einsum`` its kernel gradient is a dot contracting batch and pixels, 1.7-17x faster in
 isolation. The maths is the same; only XLA's formulation differs. Other convolutions keep
 XLA's own (3x3 kernel gradients as sums of shifted matmuls were 1.2-14x slower). In whole
-train steps the gain did not show (0.82x / 0.88x, see ModelConfig.conv_path), so XLA's own
-convolutions stay the default.
+train steps the gain depends on the CPU (see ModelConfig.conv_path): the quick config takes
+it on the CPU backend.
 
 The head's stride-2 transposed convs (``model.up2_path``): XLA's CPU backend computes the
 kernel gradient of an input-dilated convolution as one generic dilated convolution (12% of
