@@ -180,7 +180,7 @@ class TrainConfig:
 def _input_side(value) -> bool:
     """A side HRNet takes: a positive integer multiple of its total stride (a float such as
     256.0 from a hand-edited config would pass the arithmetic and fail at the first reshape)."""
-    return isinstance(value, int) and not isinstance(value, bool) and value >= INPUT_MULTIPLE and value % INPUT_MULTIPLE == 0
+    return isinstance(value, int) and value >= INPUT_MULTIPLE and value % INPUT_MULTIPLE == 0
 
 
 @dataclasses.dataclass(frozen=True)
