@@ -29,9 +29,9 @@ class ModelConfig:
     dtype: Literal["float32", "bfloat16"] = "float32"
     # cpu: 1x1 convs as matmuls (their kernel gradients alone run 1.7-17x faster on XLA's CPU
     # backend); auto: cpu on the CPU backend only; xla: XLA's own convs. The quick config
-    # takes auto (its two trainings 1.32x faster on the AMD VM); xla stays the default here:
-    # W32 with cpu is not measured, and the Intel host measured the quick nets' whole steps
-    # at 0.82x / 0.88x with cpu under load ~18 (docs/results.md, "2026-12-17 23:50").
+    # takes auto (its two trainings 1.32x faster on the AMD VM, W32's step 1.10x there); xla
+    # stays the default: the Intel host measured the quick nets' whole steps at 0.82x / 0.88x
+    # with cpu under load ~18 (docs/results.md, "2026-12-17 23:50", "2026-12-18 00:50").
     conv_path: Literal["auto", "xla", "cpu"] = "xla"
     # The head's stride-2 transposed convs: subpixel computes each as a stride-1 3x3 conv and a
     # depth-to-space (the same maths, parameters and checkpoints; value and gradients at the
