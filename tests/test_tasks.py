@@ -275,6 +275,13 @@ def test_crop_margins_must_be_positive(key, value):
         HeatmapConfig(**{key: value})
 
 
+@pytest.mark.parametrize("value", [100, 16, 0, 128.0, "128", True])
+def test_landmark_crop_must_be_a_multiple_of_32(value):
+    with pytest.raises(JaxposeInputError, match="heatmaps.input_size must be a positive multiple of 32"):
+        HeatmapConfig(input_size=value)
+    assert HeatmapConfig(input_size=96).input_size == 96
+
+
 def test_first_margin_reads_a_number_or_a_list():
     assert load_config(None, ["heatmaps.first_margin=1.6"]).heatmaps.chain_margins == (1.6,)
     assert load_config(None, ["heatmaps.first_margin=[1.6, 1.15]"]).heatmaps.chain_margins == (1.6, 1.15)

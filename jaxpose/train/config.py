@@ -99,6 +99,9 @@ class HeatmapConfig:
     test_rotations: Literal[1, 2, 4] = 1
 
     def __post_init__(self):
+        if not _input_side(self.input_size):
+            raise JaxposeInputError(f"heatmaps.input_size must be a positive multiple of {INPUT_MULTIPLE} (HRNet's "
+                                    f"strides), got {self.input_size!r}")
         for key in ("coord_weight", "recrop"):
             if not getattr(self, key) >= 0:
                 raise JaxposeInputError(f"heatmaps.{key} must be >= 0, got {getattr(self, key)!r}")
