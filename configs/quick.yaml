@@ -82,8 +82,16 @@ heatmaps:
   # re-crops below, mean S after SA-LMPE 0.248 / 0.237 / 0.248 with one chain, 0.209 / 0.210 /
   # 0.225 with the turned one, 0.223 / 0.233 / 0.238 with an upright second chain from 1.15x
   # first crops; ~1 minute more per fold. (docs/results.md: "2026-12-17 12:30", "13:25")
-  first_margin: [1.6, 1.6]
-  chain_rotation_deg: [0, 45]
+  # A third chain, upright, from first crops 4x the detector's box: a close satellite whose box
+  # holds only a part of it is seen whole there (from the 1.6x crops its landmarks collapse onto
+  # that part), a small one at another scale. The nets of runs/cpu2_f1, runs/cpu_f2, runs/s16_f1
+  # (folds 1, 2, 1): mean S after SA-LMPE 0.222 / 0.204 / 0.207 with two chains, 0.194 / 0.173 /
+  # 0.182 with this one (flips 43 / 41 / 41 -> 35 / 33 / 34); a third chain at 2.4x: 0.194 /
+  # 0.200, 3x: 0.190 / 0.193 / 0.183, 5x: 0.205 / 0.190; two more at 3x: 0.194 / 0.192. The
+  # landmark stage's predictions and RANSAC ~1 minute more per fold.
+  # (docs/results.md: "2026-12-18 02:50")
+  first_margin: [1.6, 1.6, 4.0]
+  chain_rotation_deg: [0, 45, 0]
   # The re-crops at 1.0x the previous landmarks' box instead of the training crops' 1.15x (the
   # landmark boxes hold the satellite whole; the scale jitter trains 0.75-1.25x): the same nets,
   # one chain, mean S 0.279 -> 0.248 / 0.255 -> 0.237 / 0.261 -> 0.248, median E_R 1.44 ->
