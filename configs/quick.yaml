@@ -87,8 +87,8 @@ heatmaps:
   # that part), a small one at another scale. The nets of runs/cpu2_f1, runs/cpu_f2, runs/s16_f1
   # (folds 1, 2, 1): mean S after SA-LMPE 0.222 / 0.204 / 0.207 with two chains, 0.194 / 0.173 /
   # 0.182 with this one (flips 43 / 41 / 41 -> 35 / 33 / 34); a third chain at 2.4x: 0.194 /
-  # 0.200, 3x: 0.190 / 0.193 / 0.183, 5x: 0.205 / 0.190; two more at 3x: 0.194 / 0.192. The
-  # landmark stage's predictions and RANSAC ~1 minute more per fold.
+  # 0.200, 3x: 0.190 / 0.193 / 0.183, 5x: 0.205 / 0.190; a third and a fourth at 3x (upright,
+  # turned 45): 0.194 / 0.192. The landmark stage's predictions and RANSAC ~1 minute more per fold.
   # (docs/results.md: "2026-12-18 02:50")
   first_margin: [1.6, 1.6, 4.0]
   chain_rotation_deg: [0, 45, 0]
