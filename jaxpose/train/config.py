@@ -99,9 +99,7 @@ class HeatmapConfig:
     test_rotations: Literal[1, 2, 4] = 1
 
     def __post_init__(self):
-        if not _input_side(self.input_size):
-            raise JaxposeInputError(f"heatmaps.input_size must be a positive multiple of {INPUT_MULTIPLE} (HRNet's "
-                                    f"strides), got {self.input_size!r}")
+        _check_input_side("heatmaps.input_size", self.input_size)
         for key in ("coord_weight", "recrop"):
             if not getattr(self, key) >= 0:
                 raise JaxposeInputError(f"heatmaps.{key} must be >= 0, got {getattr(self, key)!r}")
@@ -186,6 +184,11 @@ def _input_side(value) -> bool:
     return isinstance(value, int) and value >= INPUT_MULTIPLE and value % INPUT_MULTIPLE == 0
 
 
+def _check_input_side(name: str, value) -> None:
+    if not _input_side(value):
+        raise JaxposeInputError(f"{name} must be a positive multiple of {INPUT_MULTIPLE} (HRNet's strides), got {value!r}")
+
+
 @dataclasses.dataclass(frozen=True)
 class DetectorConfig:
     model: ModelConfig = ModelConfig(width=18, head="quarter")
@@ -220,11 +223,9 @@ class DetectorConfig:
     test_windows: tuple[tuple[int, int], ...] = ()
 
     def __post_init__(self):
-        for key in ("input_size", "input_height"):
-            value = getattr(self, key)
-            if value is not None and not _input_side(value):
-                raise JaxposeInputError(f"detector.{key} must be a positive multiple of {INPUT_MULTIPLE} (HRNet's "
-                                        f"strides), got {value!r}")
+        _check_input_side("detector.input_size", self.input_size)
+        if self.input_height is not None:
+            _check_input_side("detector.input_height", self.input_height)
         try:  # lists from Python, not the config loader
             windows = tuple(tuple(w) for w in self.test_windows)
         except TypeError:
