@@ -13,7 +13,7 @@ bf16 (``model.dtype: bfloat16`` against autocast), interleaved in one run: HRNet
 ``ratio_*`` and ``compile_s`` (W32 float32, with the compilation cache as configured: pass
 ``--no-compile-cache`` for a cold compile) for W32, the same per net under ``config``.
 
-    python -m experiments.bench_train --against-torch --config configs/quick.yaml [--cases w32,detector] [--compile-only]
+    python -m experiments.bench_train --against-torch --config configs/quick.yaml [--cases w32,detector] [--precisions fp32] [--compile-only]
 
 ``--train-step`` times the config's own jitted train steps (landmark net and detector, at
 their ``batch_size``, on random batches): the median images/s of ``--repeats`` timed runs of
@@ -194,9 +194,16 @@ def _with_dtype(model: ModelConfig, dtype: str) -> ModelConfig:
     return dataclasses.replace(model, dtype=dtype)
 
 
-def against_torch(cfg: Config, cases: list[str], iters: int, repeats: int, threads: int, compile_only: bool = False) -> dict:
-    """Flax and the PyTorch twin, float32 and bf16, timed in one run (interleaved); with
-    ``compile_only`` just flax's compile times (to check a warm compilation cache)."""
+PRECISIONS = ("fp32", "bf16")
+
+
+def against_torch(
+    cfg: Config, cases: list[str], iters: int, repeats: int, threads: int, compile_only: bool = False,
+    precisions: tuple[str, ...] = PRECISIONS,
+) -> dict:
+    """Flax and the PyTorch twin at each of ``precisions`` (float32, bf16), timed in one run
+    (interleaved); with ``compile_only`` just flax's compile times (to check a warm
+    compilation cache)."""
     try:
         import torch
 
@@ -233,7 +240,8 @@ def against_torch(cfg: Config, cases: list[str], iters: int, repeats: int, threa
     for case in cases:
         build, case_cfg = builders[case]
         runners, entry = {}, {}
-        for precision, bf16 in (("fp32", False), ("bf16", True)):
+        for precision in precisions:
+            bf16 = precision == "bf16"
             task, train_cfg, model_cfg, n_out, loss = build(case_cfg, bf16)
             n, side = train_cfg.batch_size, task.window
             batch = random_batch(n, side)
@@ -261,12 +269,13 @@ def against_torch(cfg: Config, cases: list[str], iters: int, repeats: int, threa
         for name, t in median_images_per_s(runners, n, iters, repeats).items():
             entry[f"{name}_img_s"] = t["images_per_s"]
             entry[f"{name}_runs"] = t["runs"]
-        for precision in ("fp32", "bf16") if runners else ():
+        for precision in precisions if runners else ():
             entry[f"ratio_{precision}"] = entry[f"flax_{precision}_img_s"] / entry[f"torch_{precision}_img_s"]
         print(f"{case}: {json.dumps(entry)}", file=sys.stderr, flush=True)
         if case == "w32":
             report.update({k: v for k, v in entry.items()})
-            report["compile_s"] = entry["compile_fp32_s"]
+            if "compile_fp32_s" in entry:
+                report["compile_s"] = entry["compile_fp32_s"]
         else:
             report["config"][case] = entry
     return report
@@ -289,6 +298,10 @@ def main(argv: list[str] | None = None) -> dict:
         help="--train-step: comma-separated model.conv_path values, timed interleaved (default: the config's)",
     )
     p.add_argument("--compile-only", action="store_true", help="--against-torch: only flax's compile times")
+    p.add_argument(
+        "--precisions", default=",".join(PRECISIONS),
+        help="--against-torch: comma-separated, of fp32 (float32) and bf16 (model.dtype bfloat16 against autocast)",
+    )
     p.add_argument("--torch-threads", type=int, default=2, help="torch.set_num_threads for --against-torch")
     p.add_argument("--batch", type=int, default=4)
     p.add_argument("--iters", type=int, default=5)
@@ -305,7 +318,10 @@ def main(argv: list[str] | None = None) -> dict:
         unknown = sorted(set(cases) - set(CASES))
         if unknown or not cases:
             raise JaxposeInputError(f"--cases {args.cases!r}: expected some of {list(CASES)}")
-        report = against_torch(cfg, cases, args.iters, args.repeats, args.torch_threads, args.compile_only)
+        precisions = tuple(x for x in args.precisions.split(",") if x)
+        if not precisions or set(precisions) - set(PRECISIONS) or len(set(precisions)) < len(precisions):
+            raise JaxposeInputError(f"--precisions {args.precisions!r}: expected some of {list(PRECISIONS)}, once each")
+        report = against_torch(cfg, cases, args.iters, args.repeats, args.torch_threads, args.compile_only, precisions)
     elif args.params_only:
         report = {"params": landmark_params()}
     elif args.train_step:

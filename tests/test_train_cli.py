@@ -74,6 +74,12 @@ def test_bench_against_torch_without_torch_says_how_to_install_it(monkeypatch):
         bench_train.main(["--against-torch", "--cases", "detector"])
 
 
+@pytest.mark.parametrize("precisions", ["fp16", "", "fp32,fp32", "fp32,bf16,int8"])
+def test_bench_against_torch_checks_its_precisions(precisions):
+    with pytest.raises(JaxposeInputError, match=f"--precisions '{precisions}'"):
+        bench_train.main(["--against-torch", "--precisions", precisions])
+
+
 @pytest.mark.parametrize("case", ["w32", "quick_landmark_net", "quick_detector"])
 def test_torch_twin_has_the_parameter_count_of_the_flax_net(case):
     torch_hrnet = pytest.importorskip("experiments.torch_hrnet")  # the optional torch extra
