@@ -99,11 +99,7 @@ def check_config(cfg: Config, fold: int) -> None:
     """Errors that must stop the job before any generation or training."""
     if not 1 <= fold <= cfg.data.n_folds:
         raise JaxposeInputError(f"--fold {fold} is out of range 1..{cfg.data.n_folds} (data.n_folds)")
-    # (DetectorConfig checks its own window.)
-    if cfg.heatmaps.input_size % 32:
-        raise JaxposeInputError(
-            f"heatmaps.input_size = {cfg.heatmaps.input_size}: HRNet's four branches need a multiple of 32"
-        )
+    # (HeatmapConfig and DetectorConfig check their own input sides.)
 
 
 # --- stages -------------------------------------------------------------------------------
