@@ -112,6 +112,7 @@ detector:
   box_candidates: 1
   box_nms_radius: 6.0
   box_switch_ratio: 2.0
+  box_check_passes: 1
   test_windows: []
 train:
   seed: 0

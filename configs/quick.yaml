@@ -171,7 +171,14 @@ detector:
   # 0.245 -> 0.220. Fold 2 (runs/final8_f2): 16 switched, 6 of 21 found, none lost; 0.230 ->
   # 0.207. (docs/results.md: "2026-12-17 15:10")
   box_candidates: 4
-  box_switch_ratio: 2.0
+  # The check over two passes, the second on the landmarks of the first (a box beside the
+  # satellite or on part of it has moved onto it there), the chains then starting from that
+  # pass's box: the nets of runs/cpu2_f1 and runs/cpu_f2 (folds 1 and 2), mean S after SA-LMPE
+  # 0.194 / 0.173 -> 0.167 / 0.172, flips 35 / 33 -> 28 / 33; at switch ratio 2.0: 0.165 /
+  # 0.179; two passes with the detector's box kept for the chains: 0.184 / 0.179.
+  # (docs/results.md: "2026-12-18 05:25")
+  box_check_passes: 2
+  box_switch_ratio: 1.5
   # Four more boxes from the frame at 352x224 (1.375x the training window): a satellite of
   # 40-70 px over clouds, which the training window's top four peaks miss, is found there
   # (images under IoU 0.1 after the check, fold 1 / fold 2: 11 -> 8 / 15 -> 10; mean S after

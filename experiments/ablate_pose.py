@@ -124,7 +124,8 @@ def open_run(run_dir: Path) -> Run:
         held_boxes, box_valid = f["boxes"], f["valid"]
     with np.load(run_dir / "landmarks_pred.npz") as f:
         # The boxes the run's landmarks were cropped from (after the landmark net's check of
-        # the detector's candidates, detector.box_candidates), where the run stored them.
+        # the detector's candidates, detector.box_candidates and box_check_passes), where the
+        # run stored them.
         held_boxes = f["boxes"] if "boxes" in f else held_boxes
     return Run(run_dir, cfg, ds, np.asarray(read_landmarks(run_dir / "landmarks.json").points),
                cv_fold.load_truth(run_dir), train_idx, held, box_valid, held_boxes)

@@ -319,7 +319,8 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, m
         "skipped_images": int((~valid).sum()),
         "detection": iou_report(truth.boxes[held][valid], box["boxes"][valid]),
         # The boxes the first crops used: the detector's after the landmark net's check
-        # (detector.box_candidates; the same as "detection" without it).
+        # (detector.box_candidates; the same as "detection" without it), re-cropped on its
+        # landmarks with detector.box_check_passes > 1.
         **({"detection_checked": iou_report(truth.boxes[held][valid], lmp["boxes"][valid]),
             "boxes_switched": int((lmp["box_choice"] > 0).sum())} if "box_choice" in lmp else {}),
         # The second stage's box: the ground truth's box rule on the last pass's landmarks

@@ -117,6 +117,7 @@ def test_box_candidates_decode_the_peaks_best_first(background):
 
 @pytest.mark.parametrize("field, value", [("box_candidates", 0), ("box_candidates", 1.5), ("box_nms_radius", 0.0),
                                           ("box_switch_ratio", 0.9), ("box_switch_ratio", float("inf")),
+                                          ("box_check_passes", 0), ("box_check_passes", 1.5), ("box_check_passes", True),
                                           ("test_windows", ((352, 220),)), ("test_windows", ((352,),)),
                                           ("test_windows", ((0, 224),)), ("test_windows", 352),
                                           ("test_windows", ((352, 224), (352, 224))), ("test_windows", ((512, 512),))])

@@ -366,29 +366,47 @@ def test_the_detectors_box_candidates_are_its_top_box_then_lesser_peaks(tiny):
     assert np.all(np.diff(conf, axis=1) <= 1e-7)  # each peak's map holds less than the one before
 
 
-def test_the_landmark_net_checks_the_detectors_box_candidates(tiny, capsys):
-    """Candidate k's score is the net's mean confidence on a one-view first crop of it; the
-    choice switches from candidate 0 where another scores box_switch_ratio times higher."""
+@pytest.mark.parametrize("passes", [1, 2])
+def test_the_landmark_net_checks_the_detectors_box_candidates(tiny, capsys, passes):
+    """Candidate k's score is the net's mean confidence after ``passes`` one-view upright
+    passes from it (the first chain's first margin, then re-crops: the first chain of
+    predict_landmarks, one view); the choice switches from candidate 0 where another scores
+    box_switch_ratio times higher."""
     cfg, ds, truth = tiny
-    cfg = _with_heatmaps(cfg, test_rotations=4, first_margin=(1.4, 1.15), candidates=2)
+    cfg = _with_heatmaps(cfg, test_rotations=4, first_margin=(1.4, 1.15), chain_rotation_deg=(45, 0), candidates=2,
+                         recrop=2, recrop_margin=1.0)
     task = landmark_task(ds, TANGO_LANDMARKS, cfg, truth)
     variables = init_variables(task.model, (1, 64, 64, 1), seed=0, scheme="he")
     idx = np.arange(2, len(ds))
     shifted = truth.boxes + np.array([40.0, 20.0, 40.0, 20.0])
     cands = np.stack([truth.boxes[idx], shifted[idx], truth.boxes[idx]], 1)
-    switch = lambda ratio: dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, box_switch_ratio=ratio))  # noqa: E731
+
+    def switch(ratio):
+        return dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, box_switch_ratio=ratio,
+                                                                     box_check_passes=passes))
+
     boxes, choice, scores = choose_boxes(ds, TANGO_LANDMARKS, switch(1.0), truth, variables, idx, cands, progress=True)
     bars = capsys.readouterr().err
-    assert all(f"box check {k}/3" in bars for k in (1, 2, 3)), bars
-    one_view = _with_heatmaps(cfg, test_rotations=1)
+    assert all(f"box check {k}/3, pass {passes}/{passes}" in bars for k in (1, 2, 3)), bars
+    check = _with_heatmaps(cfg, test_rotations=1, first_margin=1.4, chain_rotation_deg=(), candidates=1,
+                           recrop=passes - 1)
+    cropped = []  # per candidate, the boxes its last pass cropped around
     for k, rows in enumerate((truth.boxes, shifted)):
-        crop = landmark_task(ds, TANGO_LANDMARKS, one_view, truth, boxes=rows, margin=1.4)
-        np.testing.assert_allclose(scores[:, k], predict_all(crop, one_view, variables, idx, 4, 1)[1].mean(-1))
+        _, conf, _ = predict_landmarks(ds, TANGO_LANDMARKS, check, truth, variables, idx, rows)
+        np.testing.assert_allclose(scores[:, k], conf.mean(-1))
+        uv, first_conf, valid = predict_landmarks(ds, TANGO_LANDMARKS, _with_heatmaps(check, recrop=0), truth, variables,
+                                                  idx, rows)
+        if passes == 1:
+            cropped.append(rows[idx])
+        else:  # the re-crop scores other crops than the first pass, around its landmarks' box
+            assert not np.allclose(scores[:, k], first_conf.mean(-1))
+            found = np.asarray(landmark_boxes(jnp.asarray(uv), ds.camera, cfg.landmarks.margin))
+            cropped.append(np.where(valid[:, None], found, rows[idx]))
     np.testing.assert_array_equal(scores[:, 0], scores[:, 2])  # the same box, the same score: no switch to it
     expected = np.where(scores[:, 1] > scores[:, 0], 1, 0)
     assert 0 < expected.sum() < len(idx)  # the untrained net prefers either box somewhere
     np.testing.assert_array_equal(choice, expected)
-    np.testing.assert_array_equal(boxes, cands[np.arange(len(idx)), expected])
+    np.testing.assert_allclose(boxes, np.stack(cropped, 1)[np.arange(len(idx)), expected])
     never = choose_boxes(ds, TANGO_LANDMARKS, switch(1e9), truth, variables, idx, cands)
     np.testing.assert_array_equal(never[1], 0)
-    np.testing.assert_array_equal(never[0], cands[:, 0])
+    np.testing.assert_allclose(never[0], cropped[0])

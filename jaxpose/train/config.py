@@ -215,6 +215,11 @@ class DetectorConfig:
     box_candidates: int = 1
     box_nms_radius: float = 6.0  # heatmap pixels (of the training window) around an earlier peak that the next skips
     box_switch_ratio: float = 2.0
+    # Passes of that check, one view each: 1 scores the first crop around each box; more
+    # re-crop around the landmarks of the pass before (as the chains of heatmaps.recrop do) and
+    # score the last pass, where a box beside or on part of the satellite has moved onto all of
+    # it. The chains then start from the box that pass cropped around.
+    box_check_passes: int = 1
     # Further windows (width, height, multiples of 32) the detector predicts at, each giving
     # box_candidates boxes after the training window's, for the landmark net's check. A
     # larger window shows a small satellite over clouds at more pixels (and a close one at
@@ -247,6 +252,9 @@ class DetectorConfig:
             raise JaxposeInputError(f"detector.box_nms_radius must be positive, got {self.box_nms_radius!r}")
         if not (self.box_switch_ratio >= 1 and math.isfinite(self.box_switch_ratio)):
             raise JaxposeInputError(f"detector.box_switch_ratio must be finite and >= 1, got {self.box_switch_ratio!r}")
+        if not (isinstance(self.box_check_passes, int) and not isinstance(self.box_check_passes, bool)
+                and self.box_check_passes >= 1):
+            raise JaxposeInputError(f"detector.box_check_passes must be an integer >= 1, got {self.box_check_passes!r}")
 
     @property
     def window(self) -> tuple[int, int]:
@@ -269,6 +277,6 @@ class DetectorConfig:
 RUNTIME_FIELDS = (
     "checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop", "candidates", "candidate_min_ratio",
     "first_margin", "recrop_margin", "chain_rotation_deg", "test_rotations", "test_flips",
-    "box_candidates", "box_nms_radius", "box_switch_ratio", "test_windows",
+    "box_candidates", "box_nms_radius", "box_switch_ratio", "box_check_passes", "test_windows",
     "conv_path", "up2_path", "block_outputs", "cache_mb",
 )

@@ -340,27 +340,32 @@ def choose_boxes(
     candidates: Float[np.ndarray, "n c 4"], ensemble: bool = False, progress: bool = False,
 ) -> tuple[Float[np.ndarray, "n 4"], Int[np.ndarray, "n"], Float[np.ndarray, "n c"]]:
     """(boxes, choice, scores) of ``indices`` from the detector's ``candidates`` (best first):
-    each candidate's score is the landmark net's mean confidence over its landmarks on an
-    upright first crop (the first chain's margin, one view: a check, not the measurement);
-    a candidate replaces candidate 0 where it scores ``detector.box_switch_ratio`` times
-    higher (the net sees no satellite on a crop of clouds). ``progress``: a bar per candidate."""
-    margin = cfg.heatmaps.chain_margins[0]
-    one_view = dataclasses.replace(cfg, heatmaps=dataclasses.replace(cfg.heatmaps, test_rotations=1))
-    scores, readable = [], []
+    each candidate's score is the landmark net's mean confidence over its landmarks after
+    ``detector.box_check_passes`` upright passes from it (the first chain's first margin, then
+    re-crops; one view: a check, not the measurement); a candidate replaces candidate 0 where
+    it scores ``detector.box_switch_ratio`` times higher (the net sees no satellite on a crop
+    of clouds). ``boxes`` are the chosen candidate's boxes that its last pass cropped around:
+    with one pass the candidate itself, with more the landmarks' box of the pass before, which
+    a re-crop has moved from a box beside the satellite onto it. ``progress``: a bar per
+    candidate and pass."""
+    passes = cfg.detector.box_check_passes
+    check = dataclasses.replace(cfg, heatmaps=dataclasses.replace(cfg.heatmaps, test_rotations=1, recrop=passes - 1))
+    scores, readable, cropped = [], [], []
     for k in range(candidates.shape[1]):
         boxes = np.array(truth.boxes, dtype=np.float64, copy=True)
         boxes[indices] = candidates[:, k]
-        task = landmark_task(ds, points, one_view, truth, boxes=boxes, margin=margin)
-        _, conf, valid = predict_all(task, one_view, variables, indices, cfg.train.batch_size, cfg.train.workers,
-                                     ensemble, progress=f"box check {k + 1}/{candidates.shape[1]}" if progress else None)
+        _, conf, valid, last = _predict_chain(ds, points, check, truth, variables, indices, boxes,
+                                              check.heatmaps.chain_margins[0], 0.0, ensemble, False,
+                                              f"box check {k + 1}/{candidates.shape[1]}" if progress else None)
         scores.append(conf.mean(-1))
         readable.append(valid)
+        cropped.append(last)
     scores = np.stack(scores, 1)
     rows = np.arange(len(indices))
     best = scores.argmax(1)
     switch = np.logical_and.reduce(readable) & (scores[rows, best] > cfg.detector.box_switch_ratio * scores[:, 0])
     choice = np.where(switch, best, 0)
-    return candidates[rows, choice], choice, scores
+    return np.stack(cropped, 1)[rows, choice], choice, scores
 
 
 def predict_landmarks(
@@ -390,7 +395,7 @@ def predict_landmarks(
             "predict them as candidates, or give one margin"
         )
     results = [_predict_chain(ds, points, cfg, truth, variables, indices, boxes, first, turn, ensemble, candidates,
-                              f"landmarks, chain {c + 1}/{len(chains)}" if progress else None)
+                              f"landmarks, chain {c + 1}/{len(chains)}" if progress else None)[:3]
                for c, (first, turn) in enumerate(zip(chains, cfg.heatmaps.chain_rotations))]
     if len(results) == 1:
         return results[0]
@@ -404,7 +409,8 @@ def _predict_chain(
     progress: str | None,
 ):
     """One chain of ``predict_landmarks``: its first pass crops ``first_margin``, every pass's
-    crops are turned by ``rotation_deg``; ``progress``: the chain's label for a bar per pass."""
+    crops are turned by ``rotation_deg``; ``progress``: the chain's label for a bar per pass.
+    (uv, confidence, valid, the boxes of ``indices`` that the last pass cropped around)."""
     boxes = np.array(boxes, dtype=np.float64, copy=True)
     passes = 1 + cfg.heatmaps.recrop
     for p in range(passes):
@@ -418,7 +424,7 @@ def _predict_chain(
             task, cfg, variables, indices, cfg.train.batch_size, cfg.train.workers, ensemble, candidates=last,
             progress=progress and f"{progress}, pass {p + 1}/{passes}",
         )
-    return uv, conf, valid
+    return uv, conf, valid, boxes[indices]
 
 
 def landmark_errors(truth: Truth, indices: np.ndarray, uv: np.ndarray, valid: np.ndarray | None = None) -> dict:
