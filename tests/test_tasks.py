@@ -394,11 +394,11 @@ def test_the_landmark_net_checks_the_detectors_box_candidates(tiny, capsys, pass
     for k, rows in enumerate((truth.boxes, shifted)):
         _, conf, _ = predict_landmarks(ds, TANGO_LANDMARKS, check, truth, variables, idx, rows)
         np.testing.assert_allclose(scores[:, k], conf.mean(-1))
-        uv, first_conf, valid = predict_landmarks(ds, TANGO_LANDMARKS, _with_heatmaps(check, recrop=0), truth, variables,
-                                                  idx, rows)
         if passes == 1:
             cropped.append(rows[idx])
         else:  # the re-crop scores other crops than the first pass, around its landmarks' box
+            uv, first_conf, valid = predict_landmarks(ds, TANGO_LANDMARKS, _with_heatmaps(check, recrop=0), truth,
+                                                      variables, idx, rows)
             assert not np.allclose(scores[:, k], first_conf.mean(-1))
             found = np.asarray(landmark_boxes(jnp.asarray(uv), ds.camera, cfg.landmarks.margin))
             cropped.append(np.where(valid[:, None], found, rows[idx]))
