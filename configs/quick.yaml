@@ -175,7 +175,8 @@ detector:
   # satellite or on part of it has moved onto it there), the chains then starting from that
   # pass's box: the nets of runs/cpu2_f1 and runs/cpu_f2 (folds 1 and 2), mean S after SA-LMPE
   # 0.194 / 0.173 -> 0.167 / 0.172, flips 35 / 33 -> 28 / 33; at switch ratio 2.0: 0.165 /
-  # 0.179; two passes with the detector's box kept for the chains: 0.184 / 0.179.
+  # 0.179, at 1.25: 0.170 / 0.178; two passes with the detector's box kept for the chains:
+  # 0.184 / 0.179.
   # (docs/results.md: "2026-12-18 05:25")
   box_check_passes: 2
   box_switch_ratio: 1.5
