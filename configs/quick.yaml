@@ -71,7 +71,7 @@ heatmaps:
   # width-8 detector's boxes: 20.7 / 16.8 / 16.3 px). (docs/results.md: "27-epoch landmark
   # probes"; "first probes of the quick config")
   recrop: 2
-  # The first pass crops 1.6x the detector's box instead of 1.15x: a close satellite whose box
+  # The first pass crops 1.6x the (checked) box instead of 1.15x: a close satellite whose box
   # covers part of it is then seen whole, and the two re-crops tighten the crop again. The nets
   # of runs/s32e12_f1, runs/s32e12_f2, runs/new_f3 (folds 1-3): mean S after SA-LMPE 0.273 ->
   # 0.242, 0.265 -> 0.255, 0.278 -> 0.261; images with S_T > 1: 9 -> 2, 8 -> 7, 5 -> 5 (fold 1
@@ -82,7 +82,7 @@ heatmaps:
   # re-crops below, mean S after SA-LMPE 0.248 / 0.237 / 0.248 with one chain, 0.209 / 0.210 /
   # 0.225 with the turned one, 0.223 / 0.233 / 0.238 with an upright second chain from 1.15x
   # first crops; ~1 minute more per fold. (docs/results.md: "2026-12-17 12:30", "13:25")
-  # A third chain, upright, from first crops 4x the detector's box: a close satellite whose box
+  # A third chain, upright, from first crops 4x the (checked) box: a close satellite whose box
   # holds only a part of it is seen whole there (from the 1.6x crops its landmarks collapse onto
   # that part), a small one at another scale. The nets of runs/cpu2_f1, runs/cpu_f2, runs/s16_f1
   # (folds 1, 2, 1): mean S after SA-LMPE 0.222 / 0.204 / 0.207 with two chains, 0.194 / 0.173 /
@@ -98,7 +98,8 @@ heatmaps:
   # 1.20 / 1.45 -> 1.21 / 1.45 -> 1.16 deg (fold 1 at 0.9x: 0.305, at 1.05x: 0.259).
   # (docs/results.md: "2026-12-17 12:30")
   recrop_margin: 1.0
-  # Three points per landmark for RANSAC (the decoder's, then lesser peaks of >= 0.1 of the top):
+  # Three points per landmark and chain for RANSAC (the decoder's, then lesser peaks of >= 0.1 of
+  # the top; 9 per landmark with the three chains):
   # fold 1, mean S after SA-LMPE 0.711 with one, 0.667 with three, 0.656 with five (confidence
   # weights on). (docs/results.md: "2026-12-16 15:25 — resolution, detector, RANSAC")
   candidates: 3
@@ -121,7 +122,7 @@ train:
   # 0.293 with 10 epochs and the 64-channel stem; 27.9 / 29.5 min against 24.4-25.2 (quiet
   # folds 3 and 4). (docs/results.md: "2026-12-17 05:25" and "06:15")
   epochs: 12
-  batch_size: 8  # twice the updates per epoch
+  batch_size: 8  # twice the updates per epoch of batch 16
   lr: 0.002
   lr_step_epochs: [9.35, 11.05]  # at 78% and 92% of the run, as before
   checkpoint_every: 400
@@ -165,8 +166,9 @@ detector:
   # 0.375 -> 0.376. (docs/results.md: "2026-12-16 22:15")
   test_flips: 4
   # The top four peaks of the centre map as boxes; the landmark net's mean confidence on a
-  # one-view first crop of each replaces the top box where another scores twice as high (a
-  # small satellite over clouds is often a lesser peak). Fold 1 (runs/final8_f1's nets):
+  # one-view crop of each (box_check_passes below) replaces the top box where another scores
+  # box_switch_ratio times as high (a small satellite over clouds is often a lesser peak).
+  # With one pass and a ratio of 2, fold 1 (runs/final8_f1's nets):
   # 12 boxes switched, 9 of the 20 under IoU 0.1 found, none lost; mean S after SA-LMPE
   # 0.245 -> 0.220. Fold 2 (runs/final8_f2): 16 switched, 6 of 21 found, none lost; 0.230 ->
   # 0.207. (docs/results.md: "2026-12-17 15:10")

@@ -12,7 +12,8 @@ stage it reached; training resumes from its last checkpoint):
   ground_truth  ground-truth 2D landmarks, visibility and boxes of every training image
   detector      train the detector on the other folds; boxes of the held-out fold
   landmark_net  train the landmark HRNet on the other folds; landmarks of the held-out
-                fold, from crops around the detector's boxes
+                fold, from crops around the detector's boxes (checked by the net itself
+                with detector.box_candidates > 1)
   init          RANSAC PnP on the predicted landmarks
   refine        SA-LMPE over the whole fold in one batched call
   score         metrics.json: the paper's Table 1 before and after SA-LMPE
@@ -99,7 +100,6 @@ def check_config(cfg: Config, fold: int) -> None:
     """Errors that must stop the job before any generation or training."""
     if not 1 <= fold <= cfg.data.n_folds:
         raise JaxposeInputError(f"--fold {fold} is out of range 1..{cfg.data.n_folds} (data.n_folds)")
-    # (HeatmapConfig and DetectorConfig check their own input sides.)
 
 
 # --- stages -------------------------------------------------------------------------------
@@ -234,6 +234,9 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
         held_boxes, choice, scores = choose_boxes(ds, points, cfg, truth, state.variables, held,
                                                   box_candidates[:, columns], progress=progress)
         checked = {"box_choice": choice, "box_scores": scores}
+    elif det.n_boxes > 1:
+        _log.warning("detector.box_candidates and test_windows ask for %d boxes per image; the detector stage "
+                     "stored its top box alone: no check", det.n_boxes)
     boxes = np.array(truth.boxes, copy=True)
     boxes[held] = np.where(box_valid[:, None], held_boxes, truth.boxes[held])
     candidates = cfg.heatmaps.points_per_landmark > 1
@@ -319,8 +322,8 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, m
         "skipped_images": int((~valid).sum()),
         "detection": iou_report(truth.boxes[held][valid], box["boxes"][valid]),
         # The boxes the first crops used: the detector's after the landmark net's check
-        # (detector.box_candidates; the same as "detection" without it), re-cropped on its
-        # landmarks with detector.box_check_passes > 1.
+        # (detector.box_candidates > 1; absent without it), re-cropped on its landmarks with
+        # detector.box_check_passes > 1.
         **({"detection_checked": iou_report(truth.boxes[held][valid], lmp["boxes"][valid]),
             "boxes_switched": int((lmp["box_choice"] > 0).sum())} if "box_choice" in lmp else {}),
         # The second stage's box: the ground truth's box rule on the last pass's landmarks
@@ -353,7 +356,8 @@ def stage_score(fold, run_dir, truth, held, ds, margin: float) -> dict:
 def stage_report(run_dir, truth, held, ds, points, rng_seed: int = 0) -> dict:
     metrics = json.loads((run_dir / "metrics_scores.json").read_text())
     lmp, init, ref = (np.load(run_dir / f) for f in ("landmarks_pred.npz", "init.npz", "refined.npz"))
-    box = np.load(run_dir / "boxes.npz")
+    # The box the first crops used (the checked one), else the detector's top box (older runs).
+    boxes = lmp["boxes"] if "boxes" in lmp else np.load(run_dir / "boxes.npz")["boxes"]
     valid = lmp["valid"]
     fig_dir = run_dir / "figures"
     pick = np.random.default_rng(rng_seed).choice(np.flatnonzero(valid), min(MONTAGE_IMAGES, int(valid.sum())), replace=False)
@@ -362,7 +366,7 @@ def stage_report(run_dir, truth, held, ds, points, rng_seed: int = 0) -> dict:
     det_tiles, pose_tiles = [], []
     for k, j in enumerate(pick):
         image = ds.load_image(int(held[j]))
-        det_tiles.append(figures.draw_detection(image, box["boxes"][j], lmp["uv"][j], truth.boxes[held[j]], truth.uv[held[j]]))
+        det_tiles.append(figures.draw_detection(image, boxes[j], lmp["uv"][j], truth.boxes[held[j]], truth.uv[held[j]]))
         pose_tiles.append(figures.draw_wireframe(image, uv_refined[k]))
     figures.write_png(fig_dir / "detections.png", figures.montage(det_tiles))
     figures.write_png(fig_dir / "poses.png", figures.montage(pose_tiles))
@@ -396,6 +400,7 @@ def write_report(run_dir: Path, metrics: dict, title: str) -> None:
             f"{metrics['invalid_poses']} refined poses are flagged invalid (pose.valid_* settings) and scored as "
             "they are: like the challenge, every image counts in the mean.",
             tables.table1(metrics),
+            tables.box_line(metrics),
             tables.landmark_line(metrics),
             "## Figures",
             figs,
@@ -491,8 +496,11 @@ def run_all(cfg: Config, run_dir: Path, progress: bool = True, together: bool = 
             sec: {k: (int(n.sum()) if k == "n_images" else
                       pooled(sec, k).tolist() if isinstance(v, list) else float(pooled(sec, k)))
                   for k, v in per_fold[0][sec].items() if isinstance(v, (int, float, list))}
-            for sec in ("detection", "detection_refined", "landmarks", "landmarks_chosen", "init", "refined")
+            for sec in ("detection", "detection_checked", "detection_refined", "landmarks", "landmarks_chosen", "init", "refined")
+            if all(sec in m for m in per_fold)  # detection_checked: only with the box check
         },
+        **({"boxes_switched": int(sum(m["boxes_switched"] for m in per_fold))}
+           if all("boxes_switched" in m for m in per_fold) else {}),
         "outliers_per_image": float((n * [m["outliers_per_image"] for m in per_fold]).sum() / n.sum()),
         "invalid_poses": int(sum(m["invalid_poses"] for m in per_fold)),
         "timings_s": {k: float(sum(m["timings_s"][k] for m in per_fold)) for k in per_fold[0]["timings_s"]},

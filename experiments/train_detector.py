@@ -15,8 +15,9 @@ from experiments.cli import parse_args
 from experiments.train_landmarks import finish, parser, run_config, setup
 from jaxpose import distributed
 from jaxpose.io import atomic_write_json
+from jaxpose.metrics.boxes import iou_report
 from jaxpose.train.loop import train
-from jaxpose.train.tasks import box_scores, detector_task, predict_all
+from jaxpose.train.tasks import detector_task, predict_all
 
 SECTIONS = ("data", "landmarks", "detector")
 
@@ -37,7 +38,7 @@ def main(argv: list[str] | None = None) -> dict:
     if distributed.is_writer():
         boxes_json = {ds.filenames[i]: [float(v) for v in b] for i, b in zip(held, boxes)}
         atomic_write_json(out / "heldout_boxes.json", boxes_json)
-    report["boxes"] = box_scores(truth, held, boxes)
+    report["boxes"] = {**iou_report(truth.boxes[held], boxes), "n": len(held)}
     return finish(out, report)
 
 

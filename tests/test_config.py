@@ -8,6 +8,7 @@ import yaml
 
 from jaxpose.config import Config, config_to_dict, load_config, parse_overrides
 from jaxpose.errors import JaxposeInputError
+from jaxpose.train.config import HeatmapConfig
 
 
 def test_default_yaml_spells_out_the_defaults():
@@ -55,7 +56,8 @@ def test_exponent_without_a_dot_is_a_float(tmp_path):
         (["data.scale=big"], "config.data.scale: expected a number"),
         (["data.n_folds=2.5"], "config.data.n_folds: expected an integer"),
         (["data.skip_bad=1"], "expected true or false"),
-        (["heatmaps.recrop=-1"], "heatmaps.recrop must be >= 0"),
+        (["heatmaps.recrop=-1"], "heatmaps.recrop must be an integer >= 0"),
+        (["heatmaps.candidates=0"], "heatmaps.candidates must be an integer >= 1"),
         (["detector.model.upsample=-1"], r"config.detector.model: upsample = -1: must be >= 0"),
         (["model.head=full", "model.upsample=1"], r"config.model: upsample = 1: .* 0 with head 'full'"),
         (["model.stem_channels=0"], r"config.model: stem_channels must be >= 1"),
@@ -105,3 +107,11 @@ def test_package_imports_flow_one_way():
     graph = {name: _jaxpose_imports(p, set(files)) - {name} for name, p in files.items()}
     assert "jaxpose.pose.config" in graph["jaxpose.config"]
     graphlib.TopologicalSorter(graph).prepare()  # raises CycleError naming the cycle
+
+
+@pytest.mark.parametrize("field, value", [("recrop", 1.5), ("recrop", True), ("recrop", -1), ("candidates", 2.0),
+                                          ("candidates", True), ("candidates", 0)])
+def test_heatmap_counts_from_python_are_integers(field, value):
+    """The YAML loader already refuses a float for an int field; a Python caller is caught here."""
+    with pytest.raises(JaxposeInputError, match=f"heatmaps.{field} must be an integer"):
+        HeatmapConfig(**{field: value})

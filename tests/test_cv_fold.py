@@ -264,6 +264,10 @@ def test_fold_all_pools_the_folds_images(killed_then_resumed, tmp_path, monkeypa
     two = json.loads(json.dumps(one))
     two["n_images"] = two["refined"]["n_images"] = two["init"]["n_images"] = one["n_images"] // 2
     two["refined"]["S"] = one["refined"]["S"] + 1.0
+    # The box check's sections, as a run with detector.box_candidates > 1 writes them.
+    for m, iou, switched in ((one, 0.9, 3), (two, 0.6, 5)):
+        m["detection_checked"] = {"iou_mean": iou, "iou_median": iou, "iou_below_half": 0.0}
+        m["boxes_switched"] = switched
     folds = {1: one, 2: two}
     monkeypatch.setattr(cv_fold, "run_fold", lambda cfg, f, *a: folds[f])
     agg = cv_fold.run_all(load_config(None, ["data.n_folds=2"]), tmp_path / "all", progress=False)
@@ -271,5 +275,8 @@ def test_fold_all_pools_the_folds_images(killed_then_resumed, tmp_path, monkeypa
     assert agg["n_images"] == agg["refined"]["n_images"] == agg["init"]["n_images"] == n1 + n2
     np.testing.assert_allclose(agg["refined"]["S"], one["refined"]["S"] + n2 / (n1 + n2))
     assert agg["invalid_poses"] == 2 * one["invalid_poses"]
+    np.testing.assert_allclose(agg["detection_checked"]["iou_mean"], (0.9 * n1 + 0.6 * n2) / (n1 + n2))
+    assert agg["boxes_switched"] == 8
     assert json.loads((tmp_path / "all" / "metrics.json").read_text())["n_images"] == n1 + n2
-    assert (tmp_path / "all" / "report.md").exists()
+    report = (tmp_path / "all" / "report.md").read_text()
+    assert f"after the landmark net's check (8 switched) {agg['detection_checked']['iou_mean']:.3f}" in report

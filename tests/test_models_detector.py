@@ -115,7 +115,8 @@ def test_box_candidates_decode_the_peaks_best_first(background):
     assert float(conf[0, 2]) < float(conf[0, 1])
 
 
-@pytest.mark.parametrize("field, value", [("box_candidates", 0), ("box_candidates", 1.5), ("box_nms_radius", 0.0),
+@pytest.mark.parametrize("field, value", [("box_candidates", 0), ("box_candidates", 1.5), ("box_candidates", True),
+                                          ("box_nms_radius", 0.0), ("box_nms_radius", float("inf")),
                                           ("box_switch_ratio", 0.9), ("box_switch_ratio", float("inf")),
                                           ("box_check_passes", 0), ("box_check_passes", 1.5), ("box_check_passes", True),
                                           ("test_windows", ((352, 220),)), ("test_windows", ((352,),)),

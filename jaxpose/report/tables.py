@@ -58,6 +58,21 @@ def table1(metrics: dict) -> str:
     return "\n".join(lines)
 
 
+def box_line(metrics: dict) -> str:
+    """The boxes' IoU with the ground truth's at each step: the detector's top box, the box
+    the landmark net's check chose (where it ran), the re-cropped landmarks' box."""
+    def iou(d: dict) -> str:
+        return f"{d['iou_mean']:.3f} / {d['iou_median']:.3f} ({100 * d['iou_below_half']:.1f}% under 0.5)"
+
+    parts = [f"the detector's top box {iou(metrics['detection'])}"]
+    if "detection_checked" in metrics:
+        parts.append(f"after the landmark net's check ({metrics.get('boxes_switched', 0)} switched) "
+                     f"{iou(metrics['detection_checked'])}")
+    if "detection_refined" in metrics:
+        parts.append(f"the re-cropped landmarks' box {iou(metrics['detection_refined'])}")
+    return "Box IoU with the ground truth's, mean / median: " + "; ".join(parts) + "."
+
+
 def landmark_line(metrics: dict) -> str:
     lm = metrics["landmarks"]
     line = f"Landmark error on the held-out fold: mean {lm['err_px_mean']:.2f} px, median {lm['err_px_median']:.2f} px"

@@ -75,7 +75,7 @@ class HeatmapConfig:
     # (the box rule of the ground truth), so detector errors in centre and size are corrected
     # by the landmark net itself. 0 is the paper (one pass on the detector's boxes).
     recrop: int = 0
-    # Crop side / larger side of the detector's box in the first pass (None: ``margin``). With
+    # Crop side / larger side of the (checked) detector box in the first pass (None: ``margin``). With
     # re-crops a looser first crop lets a satellite whose box is too small be seen whole, and
     # the later passes (at ``recrop_margin``) tighten it again. A list runs one chain of passes
     # per value, and RANSAC gets the candidates of every chain: the chains see the satellite
@@ -100,9 +100,10 @@ class HeatmapConfig:
 
     def __post_init__(self):
         _check_input_side("heatmaps.input_size", self.input_size)
-        for key in ("coord_weight", "recrop"):
-            if not getattr(self, key) >= 0:
-                raise JaxposeInputError(f"heatmaps.{key} must be >= 0, got {getattr(self, key)!r}")
+        if not self.coord_weight >= 0:
+            raise JaxposeInputError(f"heatmaps.coord_weight must be >= 0, got {self.coord_weight!r}")
+        _check_count("heatmaps.recrop", self.recrop, 0)
+        _check_count("heatmaps.candidates", self.candidates, 1)
         for key in ("first_margin", "chain_rotation_deg"):  # lists from Python, not the config loader
             if isinstance(getattr(self, key), list):
                 object.__setattr__(self, key, tuple(getattr(self, key)))
@@ -120,8 +121,6 @@ class HeatmapConfig:
             for v in value if isinstance(value, tuple) else (value,):
                 if v is not None and not 0 < v < float("inf"):
                     raise JaxposeInputError(f"heatmaps.{key} must be a positive number, got {value!r}")
-        if not self.candidates >= 1:
-            raise JaxposeInputError(f"heatmaps.candidates must be >= 1, got {self.candidates!r}")
         if self.test_rotations not in (1, 2, 4):
             raise JaxposeInputError(f"heatmaps.test_rotations must be 1, 2 or 4, got {self.test_rotations!r}")
         if not 0 < self.candidate_min_ratio <= 1:
@@ -178,9 +177,15 @@ class TrainConfig:
     log_every: int = 20  # steps between JSONL records
 
 
+def _check_count(name: str, value, minimum: int) -> None:
+    """An integer setting (not a bool, which Python counts as one) of at least ``minimum``."""
+    if not (isinstance(value, int) and not isinstance(value, bool) and value >= minimum):
+        raise JaxposeInputError(f"{name} must be an integer >= {minimum}, got {value!r}")
+
+
 def _input_side(value) -> bool:
     """A side HRNet takes: a positive integer multiple of its total stride (a float such as
-    256.0 from a hand-edited config would pass the arithmetic and fail at the first reshape)."""
+    256.0 from a Python caller would pass the arithmetic and fail at the first reshape)."""
     return isinstance(value, int) and value >= INPUT_MULTIPLE and value % INPUT_MULTIPLE == 0
 
 
@@ -246,15 +251,12 @@ class DetectorConfig:
         object.__setattr__(self, "test_windows", windows)
         if self.test_flips not in (1, 2, 4):
             raise JaxposeInputError(f"detector.test_flips must be 1, 2 or 4, got {self.test_flips!r}")
-        if not (isinstance(self.box_candidates, int) and self.box_candidates >= 1):
-            raise JaxposeInputError(f"detector.box_candidates must be an integer >= 1, got {self.box_candidates!r}")
-        if not self.box_nms_radius > 0:
-            raise JaxposeInputError(f"detector.box_nms_radius must be positive, got {self.box_nms_radius!r}")
+        _check_count("detector.box_candidates", self.box_candidates, 1)
+        if not 0 < self.box_nms_radius < float("inf"):
+            raise JaxposeInputError(f"detector.box_nms_radius must be a positive number, got {self.box_nms_radius!r}")
         if not (self.box_switch_ratio >= 1 and math.isfinite(self.box_switch_ratio)):
             raise JaxposeInputError(f"detector.box_switch_ratio must be finite and >= 1, got {self.box_switch_ratio!r}")
-        if not (isinstance(self.box_check_passes, int) and not isinstance(self.box_check_passes, bool)
-                and self.box_check_passes >= 1):
-            raise JaxposeInputError(f"detector.box_check_passes must be an integer >= 1, got {self.box_check_passes!r}")
+        _check_count("detector.box_check_passes", self.box_check_passes, 1)
 
     @property
     def window(self) -> tuple[int, int]:

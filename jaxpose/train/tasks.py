@@ -36,7 +36,6 @@ from jaxpose.heatmaps import (
     window_to_image,
 )
 from jaxpose.landmarks import landmark_boxes, project_landmarks
-from jaxpose.metrics.boxes import box_iou
 from jaxpose.models import DETECTOR_OUTPUTS, build_hrnet, decode_box_candidates, decode_boxes, detector_loss, detector_maps
 from jaxpose.config import Config
 from jaxpose.train.config import AugmentConfig, HeatmapConfig
@@ -432,8 +431,3 @@ def landmark_errors(truth: Truth, indices: np.ndarray, uv: np.ndarray, valid: np
     counted = truth.visible[indices] if valid is None else truth.visible[indices] & valid[:, None]
     err = np.linalg.norm(uv - truth.uv[indices], axis=-1)[counted]
     return {"median_px": float(np.median(err)), "mean_px": float(np.mean(err)), "p90_px": float(np.percentile(err, 90)), "n": int(err.size)}
-
-
-def box_scores(truth: Truth, indices: np.ndarray, boxes: np.ndarray) -> dict:
-    iou = np.asarray(box_iou(jnp.asarray(truth.boxes[indices]), jnp.asarray(boxes)))
-    return {"iou_mean": float(iou.mean()), "iou_median": float(np.median(iou)), "n": int(iou.size)}
