@@ -461,7 +461,7 @@ def parse_parts(text: str) -> tuple[str, ...]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--run", required=True, help="a finished cv_fold run folder (one fold)")
-    add_config_arguments(parser)
+    add_config_arguments(parser, example="finetune_steps=150")
     parser.add_argument("--parts", default=",".join(PARTS), help=f"comma-separated subset of {', '.join(PARTS)}")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     args = parse_args(parser, argv)

@@ -29,13 +29,17 @@ def parse_args(parser: argparse.ArgumentParser, argv: list[str] | None = None) -
     return args
 
 
-def run_and_report(job: Callable[[], dict]) -> int:
-    """Run ``job``; print its summary as the last stdout line (JSON) and return 0, or print
-    the input error on stderr and return 2."""
+def exit_status(command: Callable[[], object]) -> int:
+    """Run ``command`` (which prints its own output): 0, or its input error on stderr and 2."""
     try:
-        summary = job()
+        command()
     except JaxposeInputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(json.dumps(summary))
     return 0
+
+
+def run_and_report(job: Callable[[], dict]) -> int:
+    """Run ``job``; print its summary as the last stdout line (JSON) and return 0, or print
+    the input error on stderr and return 2."""
+    return exit_status(lambda: print(json.dumps(job())))

@@ -16,7 +16,7 @@ stage it reached; training resumes from its last checkpoint):
                 with detector.box_candidates > 1)
   init          RANSAC PnP on the predicted landmarks
   refine        SA-LMPE over the whole fold in one batched call
-  score         metrics.json: the paper's Table 1 before and after SA-LMPE
+  score         metrics_scores.json: the paper's Table 1 before and after SA-LMPE
   report        report.md and its figures
 
 ``--fold all`` runs every fold into ``<out>/fold<k>`` and aggregates them in ``<out>``.
@@ -513,8 +513,7 @@ def run_all(cfg: Config, run_dir: Path, progress: bool = True, together: bool = 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_config_arguments(parser)
-    parser.set_defaults(config=str(QUICK_CONFIG))
+    add_config_arguments(parser, default=str(QUICK_CONFIG))
     parser.add_argument("--fold", default="1", help="held-out fold, 1..data.n_folds, or 'all'")
     parser.add_argument("--out", default="runs/quick", help="run folder")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")

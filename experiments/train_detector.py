@@ -8,10 +8,11 @@ Writes ``eval.json`` (mean / median IoU against the relaxed ground-truth boxes) 
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
-from experiments.cli import parse_args
+from experiments.cli import exit_status, parse_args
 from experiments.train_landmarks import finish, parser, run_config, setup
 from jaxpose import distributed
 from jaxpose.io import atomic_write_json
@@ -43,4 +44,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(exit_status(main))

@@ -256,14 +256,16 @@ def config_to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def add_config_arguments(parser) -> None:
-    """The ``--config`` and ``--set`` flags every experiment takes."""
-    parser.add_argument("--config", default=None, help="YAML config file (default: built-in defaults)")
+def add_config_arguments(parser, default: str | None = None, example: str = "landmarks.margin=0.1") -> None:
+    """The ``--config`` and ``--set`` flags every experiment takes: ``default`` the config file
+    used without ``--config`` (None: the built-in defaults); ``example`` an override (a flat
+    settings class, such as the ablation's, takes FIELD=VALUE)."""
+    parser.add_argument("--config", default=default, help=f"YAML config file (default: {default or 'built-in defaults'})")
     parser.add_argument(
         "--set",
         dest="overrides",
         action="append",
         default=[],
-        metavar="SECTION.FIELD=VALUE",
-        help="override one config field, e.g. --set landmarks.margin=0.1 (repeatable)",
+        metavar="SECTION.FIELD=VALUE" if "." in example.split("=")[0] else "FIELD=VALUE",
+        help=f"override one config field, e.g. --set {example} (repeatable)",
     )

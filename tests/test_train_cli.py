@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from experiments import bench_train, train_detector, train_landmarks
+from experiments.cli import exit_status
 from jaxpose.data.synthetic import write_dataset
 from jaxpose.errors import JaxposeInputError
 
@@ -41,9 +42,14 @@ def test_detector_then_landmarks_on_its_boxes(root, tmp_path, capsys):
     assert json.loads((tmp_path / "lm" / "eval.json").read_text()) == lm
 
 
-def test_missing_dataset_says_how_to_make_one(tmp_path):
+def test_missing_dataset_says_how_to_make_one(tmp_path, capsys):
+    args = ["--set", f"data.root={tmp_path / 'none'}", "--out", str(tmp_path / "o")]
     with pytest.raises(JaxposeInputError, match="make_synthetic"):
-        train_landmarks.main(["--set", f"data.root={tmp_path / 'none'}", "--out", str(tmp_path / "o")])
+        train_landmarks.main(args)
+    # As a command: the message on stderr and status 2, not a traceback.
+    assert exit_status(lambda: train_landmarks.main(args)) == 2
+    err = capsys.readouterr().err
+    assert "error: " in err and "make_synthetic" in err
 
 
 def test_bench_params_only_prints_one_json_line(tmp_path, capsys):
