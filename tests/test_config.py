@@ -115,3 +115,17 @@ def test_heatmap_counts_from_python_are_integers(field, value):
     """The YAML loader already refuses a float for an int field; a Python caller is caught here."""
     with pytest.raises(JaxposeInputError, match=f"heatmaps.{field} must be an integer"):
         HeatmapConfig(**{field: value})
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["heatmaps.sigma=0"], "heatmaps.sigma must be a finite number > 0"),
+    (["heatmaps.beta=0.5"], "heatmaps.beta must be a finite number >= 1"),
+    (["heatmaps.radius=0"], "heatmaps.radius must be an integer >= 1"),
+    (["heatmaps.dark_blur_sigma=-1"], "heatmaps.dark_blur_sigma must be a finite number >= 0"),
+    (["detector.sigma=.inf"], "detector.sigma must be a finite number > 0"),
+    (["detector.size_weight=-1"], "detector.size_weight must be a finite number >= 0"),
+    (["detector.radius=0"], "detector.radius must be an integer >= 1"),
+])
+def test_heatmap_and_detector_numbers_are_checked_where_the_config_is_read(overrides, message):
+    with pytest.raises(JaxposeInputError, match=message):
+        load_config(overrides=overrides)

@@ -100,8 +100,11 @@ class HeatmapConfig:
 
     def __post_init__(self):
         _check_input_side("heatmaps.input_size", self.input_size)
-        if not self.coord_weight >= 0:
-            raise JaxposeInputError(f"heatmaps.coord_weight must be >= 0, got {self.coord_weight!r}")
+        _check_number("heatmaps.coord_weight", self.coord_weight, 0, low_ok=True)
+        _check_number("heatmaps.sigma", self.sigma, 0)
+        _check_number("heatmaps.beta", self.beta, 1, low_ok=True)
+        _check_number("heatmaps.dark_blur_sigma", self.dark_blur_sigma, 0, low_ok=True)
+        _check_count("heatmaps.radius", self.radius, 1)
         _check_count("heatmaps.recrop", self.recrop, 0)
         _check_count("heatmaps.candidates", self.candidates, 1)
         for key in ("first_margin", "chain_rotation_deg"):  # lists from Python, not the config loader
@@ -183,6 +186,13 @@ def _check_count(name: str, value, minimum: int) -> None:
         raise JaxposeInputError(f"{name} must be an integer >= {minimum}, got {value!r}")
 
 
+def _check_number(name: str, value, low: float, low_ok: bool = False) -> None:
+    """A finite number above ``low`` (or equal to it, with ``low_ok``)."""
+    if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            and (value >= low if low_ok else value > low)):
+        raise JaxposeInputError(f"{name} must be a finite number {'>=' if low_ok else '>'} {low}, got {value!r}")
+
+
 def _input_side(value) -> bool:
     """A side HRNet takes: a positive integer multiple of its total stride (a float such as
     256.0 from a Python caller would pass the arithmetic and fail at the first reshape)."""
@@ -234,6 +244,9 @@ class DetectorConfig:
 
     def __post_init__(self):
         _check_input_side("detector.input_size", self.input_size)
+        _check_number("detector.sigma", self.sigma, 0)
+        _check_number("detector.size_weight", self.size_weight, 0, low_ok=True)
+        _check_count("detector.radius", self.radius, 1)
         if self.input_height is not None:
             _check_input_side("detector.input_height", self.input_height)
         try:  # lists from Python, not the config loader
