@@ -271,15 +271,21 @@ def initial_poses(cfg: Config, camera, points: np.ndarray, uv: np.ndarray, conf:
     return init, chosen_conf, depth
 
 
+def crop_boxes(run_dir: Path) -> np.ndarray:
+    """The held-out boxes the landmarks' first crops were cut from (the checked ones); in runs
+    from before they were stored, the detector's top boxes."""
+    with np.load(run_dir / "landmarks_pred.npz") as f:
+        if "boxes" in f:
+            return f["boxes"]
+    with np.load(run_dir / "boxes.npz") as f:
+        return f["boxes"]
+
+
 def stage_init(cfg, ds, points, run_dir: Path) -> dict:
     with np.load(run_dir / "landmarks_pred.npz") as f:
         key = "candidates_" if "candidates_uv" in f else ""
         uv, conf = f[key + "uv"], f[key + "confidence"]
-        # The boxes the landmarks were cropped from (runs before they were stored: the detector's).
-        boxes = f["boxes"] if "boxes" in f else None
-    if boxes is None:
-        with np.load(run_dir / "boxes.npz") as f:
-            boxes = f["boxes"]
+    boxes = crop_boxes(run_dir)
     init, chosen_conf, depth = initial_poses(cfg, ds.camera, points, uv, conf, boxes)
     atomic_write(run_dir / "init.npz", lambda p: np.savez(
         p, q=init.q, t=init.t, valid=init.valid, stage=init.stage, inliers=init.inliers, choice=init.choice,
@@ -356,8 +362,7 @@ def stage_score(fold, run_dir, truth, held, ds, margin: float) -> dict:
 def stage_report(run_dir, truth, held, ds, points, rng_seed: int = 0) -> dict:
     metrics = json.loads((run_dir / "metrics_scores.json").read_text())
     lmp, init, ref = (np.load(run_dir / f) for f in ("landmarks_pred.npz", "init.npz", "refined.npz"))
-    # The box the first crops used (the checked one), else the detector's top box (older runs).
-    boxes = lmp["boxes"] if "boxes" in lmp else np.load(run_dir / "boxes.npz")["boxes"]
+    boxes = crop_boxes(run_dir)
     valid = lmp["valid"]
     fig_dir = run_dir / "figures"
     pick = np.random.default_rng(rng_seed).choice(np.flatnonzero(valid), min(MONTAGE_IMAGES, int(valid.sum())), replace=False)

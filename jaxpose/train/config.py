@@ -265,10 +265,8 @@ class DetectorConfig:
         if self.test_flips not in (1, 2, 4):
             raise JaxposeInputError(f"detector.test_flips must be 1, 2 or 4, got {self.test_flips!r}")
         _check_count("detector.box_candidates", self.box_candidates, 1)
-        if not 0 < self.box_nms_radius < float("inf"):
-            raise JaxposeInputError(f"detector.box_nms_radius must be a positive number, got {self.box_nms_radius!r}")
-        if not (self.box_switch_ratio >= 1 and math.isfinite(self.box_switch_ratio)):
-            raise JaxposeInputError(f"detector.box_switch_ratio must be finite and >= 1, got {self.box_switch_ratio!r}")
+        _check_number("detector.box_nms_radius", self.box_nms_radius, 0)
+        _check_number("detector.box_switch_ratio", self.box_switch_ratio, 1, low_ok=True)
         _check_count("detector.box_check_passes", self.box_check_passes, 1)
 
     @property
