@@ -101,6 +101,11 @@ def _all_finite(x, axis=-1):
     return jnp.all(jnp.isfinite(x), axis=axis)
 
 
+def _cool(schedule: Schedule, delta, eps):
+    """One round's cooling of the Huber scale and the outlier threshold."""
+    return jnp.maximum(schedule.delta_min, schedule.lambda_delta * delta), jnp.maximum(schedule.eps_min, schedule.lambda_eps * eps)
+
+
 def _keep_weights(keep, r, eps, droppable, softness: float):
     """H_t+1 as weights: ``keep`` times whether each residual r_i is within eps (a C^1 step
     of half-width ``softness`` px, or the hard test at 0); ``keep`` unchanged if that would
@@ -146,21 +151,33 @@ def _salmpe_one(corr: Correspondences, schedule: Schedule, config: RefineConfig)
     base_weight = conf if config.confidence_weighting else jnp.ones_like(conf)
     droppable = conf < config.gate_confidence if config.confidence_gate else jnp.ones_like(kept0)
 
-    def round_(carry, final: bool):
+    def round_(data, carry, final: bool):
+        z, X, K, dist, base_weight = data
         R, t, keep, delta, eps = carry
         problem = Problem(z, X, K, dist, base_weight * keep)
         R, t, ok, steps = solve_round(R, t, problem, huber_scale(delta, config), config, polished=final)
         r, _ = reprojection(R, t, problem)
         keep = _keep_weights(keep, r, eps, droppable, config.mask_softness_px)
-        delta = jnp.maximum(schedule.delta_min, schedule.lambda_delta * delta)
-        eps = jnp.maximum(schedule.eps_min, schedule.lambda_eps * eps)
-        return (R, t, keep, delta, eps), (R, t, keep, ok, steps)
+        return (R, t, keep, *_cool(schedule, delta, eps)), (R, t, keep, ok, steps)
 
+    # With the implicit adjoint and the hard mask the rounds before the last carry no
+    # derivative: the final round's minimiser does not depend on where its LM starts, and the
+    # hard mask is piecewise constant. Their scan then runs on stop-gradient inputs, so that
+    # a derivative does not linearise and transpose it (about a third of the trace and compile
+    # of SA-LMPE's derivative, and of its backward pass); only the Huber scale and outlier
+    # threshold they hand on stay functions of the schedule. Their poses (round_q, round_t
+    # before the last) are then values only.
+    data = (z, X, K, dist, base_weight)
+    carry = (R_start, t_start, kept_start.astype(X.dtype), schedule.delta0, schedule.eps0)
+    detached = config.adjoint == "implicit" and config.mask_softness_px == 0
+    early_data, early_carry = jax.lax.stop_gradient((data, carry)) if detached else (data, carry)
+    carry, early = jax.lax.scan(lambda c, _: round_(early_data, c, False), early_carry, length=config.t_max - 1)
+    if detached:
+        cooled = jax.lax.fori_loop(0, config.t_max - 1, lambda _, c: _cool(schedule, *c), (schedule.delta0, schedule.eps0))
+        carry = (*carry[:3], *cooled)
     # The final round is polished to LM's tolerance: the optimum whose optimality condition
     # the implicit adjoint differentiates.
-    carry = (R_start, t_start, kept_start.astype(X.dtype), schedule.delta0, schedule.eps0)
-    carry, early = jax.lax.scan(lambda c, _: round_(c, False), carry, length=config.t_max - 1)
-    (R, t, keep, _, _), last = round_(carry, True)
+    (R, t, keep, _, _), last = round_(data, carry, True)
     Rs, ts, keeps, oks, steps = (jnp.concatenate([a, b[None]]) for a, b in zip(early, last))
 
     q = rotmat_to_quat(R)
