@@ -334,11 +334,12 @@ def test_the_detector_predicts_at_its_test_windows_too(tiny, capsys):
     assert boxes.shape == (4, 4, 4) and conf.shape == (4, 4) and valid.all()
     bars = capsys.readouterr().err
     assert "detector boxes at 96x64" in bars and "detector boxes at 192x128" in bars, bars
-    own, own_conf, _ = predict_all(task, cfg, variables, idx, 4, 1, candidates=True)
+    batch = det.train.batch_size  # detector_boxes' batches (the 4 images padded to it): the same program
+    own, own_conf, _ = predict_all(task, cfg, variables, idx, batch, 1, candidates=True)
     np.testing.assert_array_equal(boxes[:, :2], own)
     np.testing.assert_array_equal(conf[:, :2], own_conf)
     np.testing.assert_array_equal(detector_boxes(ds, both, truth, variables, idx)[0],
-                                  predict_all(task, cfg, variables, idx, 4, 1)[0])
+                                  predict_all(task, cfg, variables, idx, batch, 1)[0])
     wide = detector_task(ds, both, truth, (192, 128))
     samples = [wide.sample(i, None) for i in idx]
     assert wide.window == (192, 128) and samples[0]["image"].shape == (128, 192)

@@ -166,6 +166,25 @@ def test_prediction_maps_back_to_full_image_pixels(tiny, uninterrupted):
     assert np.all(np.abs(uv - centre[:, None]) <= side[:, None, None] / 2 + 1e-3)
 
 
+def test_a_short_last_batch_is_padded_and_compiles_nothing_new(tiny, uninterrupted):
+    """6 images in batches of 4: the last batch of 2 is padded to 4 rows (the program compiled
+    for the first batch), and the padding leaves the real rows' predictions as they are."""
+    from jaxpose import compilation
+
+    cfg, _, task, train_idx, held = tiny
+    _, trained = uninterrupted
+    images = np.concatenate([held, train_idx[:2]])
+    stats = compilation.count_compilations()
+    first = predict_all(task, cfg, trained.variables, images[:4], 4, 2)  # compiles for batches of 4
+    before = stats.in_this_thread()
+    padded = predict_all(task, cfg, trained.variables, images, 4, 2)
+    assert stats.in_this_thread() == before
+    assert [len(a) for a in padded] == [len(images)] * 3
+    last = predict_all(task, cfg, trained.variables, images[4:], 2, 2)  # the last two unpadded
+    for a, b, c in zip(first, last, padded):
+        np.testing.assert_allclose(c, np.concatenate([a, b]), rtol=1e-5, atol=1e-4)
+
+
 @pytest.mark.parametrize("warmup", [0.0, 0.5])
 def test_step_schedule_drops_at_the_configured_epochs(warmup):
     cfg = TrainConfig(epochs=6, lr=2e-3, lr_step_epochs=(3, 5), lr_factor=0.1, warmup_epochs=warmup)

@@ -81,7 +81,8 @@ class SALMPEResult(NamedTuple):
     # image that was not solved. This was ``converged``: renamed, as it says nothing of validity.
     lm_converged: Bool[Array, " batch"]
     num_steps: Int[Array, " batch"]  # LM steps over all rounds
-    # T_1 .. T_tmax, the rounds' solutions (t above may differ: moved into corr.depth_range)
+    # T_1 .. T_tmax, the rounds' solutions (t above may differ: moved into corr.depth_range);
+    # with the implicit adjoint and the hard mask, those before T_tmax are not differentiated
     round_q: Float[Array, "batch rounds 4"]
     round_t: Float[Array, "batch rounds 3"]
     round_inliers: Bool[Array, "batch rounds n"]  # H_1 .. H_tmax

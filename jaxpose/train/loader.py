@@ -101,7 +101,9 @@ class Loader:
 
 
 def evaluation_batches(sample: SampleFn, indices: np.ndarray, batch_size: int, workers: int = 4) -> Iterator[tuple[np.ndarray, dict]]:
-    """(indices, arrays) over ``indices`` without augmentation; the last batch may be short."""
+    """(indices, arrays) over ``indices`` without augmentation. A short last batch is padded to
+    ``batch_size`` rows with copies of its last image (``indices`` holds only the real ones), so
+    that every batch has the shape one compilation was made for."""
     chunks = [indices[i : i + batch_size] for i in range(0, len(indices), batch_size)]
 
     def load(chunk):
@@ -112,7 +114,9 @@ def evaluation_batches(sample: SampleFn, indices: np.ndarray, batch_size: int, w
             except JaxposeInputError as e:
                 log.warning("skipping image %d: %s", i, e)
                 out.append(None)
-        return chunk, stack_samples(out, f"images {chunk[0]}..{chunk[-1]}")[0]
+        arrays = stack_samples(out, f"images {chunk[0]}..{chunk[-1]}")[0]
+        pad = batch_size - len(chunk)
+        return chunk, {k: np.concatenate([v, np.repeat(v[-1:], pad, 0)]) if pad else v for k, v in arrays.items()}
 
     with concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="eval-loader") as pool:
         yield from pool.map(load, chunks)

@@ -326,11 +326,12 @@ def predict_all(
     preds, confs, valid = [], [], []
     batches = tqdm(evaluation_batches(task.sample, indices, batch_size, workers), total=-(-len(indices) // batch_size),
                    desc=progress, unit="batch", leave=False, disable=progress is None or not is_writer())
-    for _, arrays in batches:
+    for chunk, arrays in batches:
         p, c = predict(variables, arrays["image"], arrays["affine"])
-        preds.append(np.asarray(p))
-        confs.append(np.asarray(c))
-        valid.append(arrays["valid"] > 0)
+        n = len(chunk)  # the rows past it pad the last batch
+        preds.append(np.asarray(p)[:n])
+        confs.append(np.asarray(c)[:n])
+        valid.append(arrays["valid"][:n] > 0)
     return np.concatenate(preds), np.concatenate(confs), np.concatenate(valid)
 
 
