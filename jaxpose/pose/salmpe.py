@@ -164,10 +164,11 @@ def _salmpe_one(corr: Correspondences, schedule: Schedule, config: RefineConfig)
     # With the implicit adjoint and the hard mask the rounds before the last carry no
     # derivative: the final round's minimiser does not depend on where its LM starts, and the
     # hard mask is piecewise constant. Their scan then runs on stop-gradient inputs, so that
-    # a derivative does not linearise and transpose it (about a third of the trace and compile
-    # of SA-LMPE's derivative, and of its backward pass); only the Huber scale and outlier
-    # threshold they hand on stay functions of the schedule. Their poses (round_q, round_t
-    # before the last) are then values only.
+    # a derivative does not linearise and transpose it (about half the trace and compile of
+    # SA-LMPE's derivative, 4.5x its backward pass at 256 images; docs/results.md,
+    # "2026-12-18 10:45"); only the Huber scale and outlier threshold they hand on stay
+    # functions of the schedule. Their poses (round_q, round_t before the last) are then
+    # values only.
     data = (z, X, K, dist, base_weight)
     carry = (R_start, t_start, kept_start.astype(X.dtype), schedule.delta0, schedule.eps0)
     detached = config.adjoint == "implicit" and config.mask_softness_px == 0
