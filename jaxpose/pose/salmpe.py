@@ -153,7 +153,7 @@ def _salmpe_one(corr: Correspondences, schedule: Schedule, config: RefineConfig)
     droppable = conf < config.gate_confidence if config.confidence_gate else jnp.ones_like(kept0)
 
     def round_(data, carry, final: bool):
-        z, X, K, dist, base_weight = data
+        z, X, K, dist, base_weight, schedule = data
         R, t, keep, delta, eps = carry
         problem = Problem(z, X, K, dist, base_weight * keep)
         R, t, ok, steps = solve_round(R, t, problem, huber_scale(delta, config), config, polished=final)
@@ -168,8 +168,10 @@ def _salmpe_one(corr: Correspondences, schedule: Schedule, config: RefineConfig)
     # SA-LMPE's derivative, 4.5x its backward pass at 256 images; docs/results.md,
     # "2026-12-18 10:45"); only the Huber scale and outlier threshold they hand on stay
     # functions of the schedule. Their poses (round_q, round_t before the last) are then
-    # values only.
-    data = (z, X, K, dist, base_weight)
+    # values only. The schedule rides in ``data``, not in round_'s closure: closed over, its
+    # tangent reached the detached scan and linearised it again (the implicit-adjoint
+    # derivative with respect to delta_min: trace 24 -> 11 s, compile 13.6 -> 6.3 s at -O0).
+    data = (z, X, K, dist, base_weight, schedule)
     carry = (R_start, t_start, kept_start.astype(X.dtype), schedule.delta0, schedule.eps0)
     detached = config.adjoint == "implicit" and config.mask_softness_px == 0
     early_data, early_carry = jax.lax.stop_gradient((data, carry)) if detached else (data, carry)
