@@ -382,11 +382,12 @@ def solve_round(
     problem: Problem,
     a: Float[Array, ""],
     config: RefineConfig,
-    polished: bool = False,
+    polished: bool | Bool[Array, ""] = False,
 ) -> tuple[Float[Array, "3 3"], Float[Array, 3], Bool[Array, ""], Int[Array, ""]]:
     """One LMPE solve from (R0, t0) with Huber scale ``a``: (R, t, converged, LM steps);
     ``polished``: LM starts from `polish`'s point instead (converged if either met LM's
-    tolerance)."""
+    tolerance). A traced ``polished`` (SA-LMPE's round index in a scan) polishes under
+    ``lax.cond``."""
     rtol, atol = _tolerances(config, t0.dtype)
     # Normal equations + Cholesky, unrolled (normal_cholesky): several times faster under
     # vmap on CPU than QR, and J^T J of a pose with the damping added is well conditioned.
@@ -394,8 +395,12 @@ def solve_round(
     y0 = jnp.concatenate([jnp.zeros(3, t0.dtype), t0])
     args = (problem, R0, a)
     polished_ok = jnp.asarray(False)
-    if polished:
+    if polished is True:
         y0, polished_ok = polish(y0, args, config)
+    elif polished is not False:
+        y0, polished_ok = jax.lax.cond(
+            polished, lambda y, args: polish(y, args, config), lambda y, args: (y, polished_ok), y0, args
+        )
     if config.adjoint == "implicit":
         sol = optx.least_squares(
             robust_residuals, solver, y0, args=args, max_steps=config.max_lm_steps,
