@@ -105,18 +105,16 @@ def test_gross_outliers_are_masked_and_pose_recovers(noisy, offset_px):
         np.testing.assert_allclose(res.t[b], t_ref, rtol=1e-6)
 
 
-def test_vmapped_equals_per_image(noisy):
+def test_an_image_is_refined_as_if_alone_in_its_batch(noisy):
+    """No image's result depends on the others of its batch: a batch of copies of one image
+    (the same shapes, so the same compiled program) gives that image's result bit for bit."""
     fold, q0, t0, res = noisy
     for b in (2, 5):
-        one = run(fold["points2d"][b : b + 1], q0[b : b + 1], t0[b : b + 1], fold["confidence"][b : b + 1])
-        # A batch of 1 compiles to other kernels, so the LM iterates differ by rounding and
-        # the poses agree to the solver's tolerance (1e-8), not to the last digit.
-        for name in ("q", "t", "pose_std"):
-            np.testing.assert_allclose(getattr(one, name)[0], getattr(res, name)[b], rtol=1e-7, atol=1e-10)
-        np.testing.assert_array_equal(one.inliers[0], res.inliers[b])
-        # Not the LM step count: near the minimum, which rounding-level differences make LM
-        # accept or reject varies with the kernels, not with the pose.
-        assert one.lm_converged[0] == res.lm_converged[b]
+        copies = lambda a: np.repeat(a[b : b + 1], B, axis=0)
+        alone = run(copies(fold["points2d"]), copies(q0), copies(t0), copies(fold["confidence"]))
+        for name, value in alone._asdict().items():
+            for row in (0, B - 1):
+                np.testing.assert_array_equal(value[row], getattr(res, name)[b], err_msg=name)
 
 
 def test_degenerate_images_are_flagged_and_do_not_affect_the_batch(noisy):

@@ -114,11 +114,13 @@ def _importable(name: str) -> bool:
 
 def test_bench_paths_and_ceres_check(capsys):
     """The benchmark's JAX, OpenCV and scipy paths on a tiny set, and its check against the
-    Ceres loop (one run, one compilation of each program); without the bench extra's
-    pycolmap and pyceres the check is skipped, after the other paths ran."""
+    Ceres loop (one run); without the bench extra's pycolmap and pyceres the check is
+    skipped, after the other paths ran. The benchmark runs at the check's bound of 100 LM
+    steps, so the check's program is the benchmark's, read back from the compilation cache
+    (one XLA compilation instead of two: 22 -> 12 s alone)."""
     ceres = _importable("pycolmap") and _importable("pyceres")
     assert bench_refine.main(["--n", "8", "--repeats", "1", "--steps-sweep", "", "--polish-sweep", "",
-                              "--n-slow", "4", "--max-lm-steps", "8"]
+                              "--n-slow", "4", "--max-lm-steps", "100"]
                              + (["--check-n", "8"] if ceres else ["--skip-ceres"])) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     by_method = {r["method"].split(" (")[0]: r for r in summary["rows"]}
