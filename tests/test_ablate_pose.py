@@ -285,7 +285,8 @@ def test_the_run_is_read_with_the_boxes_its_landmarks_were_cropped_from(tmp_path
 
 @pytest.mark.slow
 def test_cli_on_a_trained_tiny_run(tmp_path, capsys):
-    """Every part on a real cv_fold run (tiny, one epoch): ablation.json, the table, figures."""
+    """Every part on a real cv_fold run (tiny nets, one epoch; its held-out landmarks replaced,
+    below): ablation.json, the table, figures."""
     from experiments import cv_fold
 
     write_dataset(tmp_path / "synthetic", n=40, seed=2, scale=0.1, progress=False)
@@ -298,16 +299,35 @@ def test_cli_on_a_trained_tiny_run(tmp_path, capsys):
         f"detector: {{input_size: 64, model: {TINY_NET}, train: {train}}}",
         "pose: {max_lm_steps: 3, polish_steps: 10}",
     ]))
-    cv_args = ["--config", str(tmp_path / "tiny.yaml"), "--fold", "2", "--out", str(tmp_path / "run"), "--no-progress"]
+    run = tmp_path / "run"
+    cv_args = ["--config", str(tmp_path / "tiny.yaml"), "--fold", "2", "--out", str(run), "--no-progress"]
     assert cv_fold.main(cv_args) == 0
+    # One-epoch nets give no usable pose (every held-out pose is invalid), and the landmark
+    # influences need valid ones: the held-out predictions become the truth with noise and one
+    # gross outlier per image (as in small_run: the schedule then moves S), and the pose stages
+    # run again on them. The nets (decoders, fine-tuning) stay the trained ones.
+    truth = np.load(run / "ground_truth.npz")
+    _, held = fold_indices(len(truth["uv"]), 2)
+    lmp = dict(np.load(run / "landmarks_pred.npz"))
+    uv = truth["uv"][held] + 0.3 * np.random.default_rng(0).normal(size=lmp["uv"].shape)
+    uv[:, 3] += 15.0
+    conf = np.where(np.arange(11) == 3, 0.3, 0.9) * np.ones((len(held), 1))
+    np.savez(run / "landmarks_pred.npz", **{**lmp, "uv": uv, "confidence": conf})
+    stages = json.loads((run / "stages.json").read_text())
+    atomic_write_json(run / "stages.json", {k: v for k, v in stages.items() if k not in ("init", "refine", "score", "report")})
+    assert cv_fold.main(cv_args) == 0
+    assert np.load(run / "refined.npz")["valid"].any()
     small = ["--set", "finetune_steps=2", "--set", "batch_size=4", "--set", "tune_images=8", "--set", "tune_steps=2"]
-    assert ablate_pose.main(["--run", str(tmp_path / "run"), "--no-progress"] + small) == 0
-    result = json.loads((tmp_path / "run" / "ablation.json").read_text())
+    assert ablate_pose.main(["--run", str(run), "--no-progress"] + small) == 0
+    result = json.loads((run / "ablation.json").read_text())
     assert set(result["parts"]) == set(ablate_pose.PARTS)
     assert set(result["parts"]["decoders"]["result"]) == set(ablate_pose.DECODERS)
     assert {"none", "heatmap", "pose", "mixed"} <= set(result["parts"]["finetune"]["result"])
+    # The tuning images are training images through the one-epoch nets, whose poses are all
+    # unsolvable: a finite gradient (zero here); test_tuned_schedule_gradient_is_finite_and_nonzero
+    # checks that it moves on usable ones.
     grad = np.array(result["parts"]["refinement"]["result"]["tuning"]["grad_initial"])
-    assert np.all(np.isfinite(grad)) and np.any(grad != 0)
+    assert np.all(np.isfinite(grad))
     for name in ("schedule_tuning", "finetune_losses", "landmark_influence", "pose_calibration"):
         image = cv2.imread(str(tmp_path / "run" / "figures" / f"{name}.png"))
         assert image is not None and image.std() > 0, name
