@@ -170,14 +170,14 @@ def _salmpe_one(corr: Correspondences, schedule: Schedule, config: RefineConfig)
     # functions of the schedule. Their poses (round_q, round_t before the last) are then
     # values only. The schedule rides in ``data``, not in round_'s closure: closed over, its
     # tangent reached the detached scan and linearised it again (the implicit-adjoint
-    # derivative with respect to delta_min: trace 24 -> 11 s, compile 13.6 -> 6.3 s at -O0).
+    # derivative with respect to delta_min at -O0: compile 13.6 -> 6.3 s; "2026-12-18 13:15").
     # The final round is polished to LM's tolerance: the optimum whose optimality condition
     # the implicit adjoint differentiates.
     data = (z, X, K, dist, base_weight, schedule)
     carry = (R_start, t_start, kept_start.astype(X.dtype), schedule.delta0, schedule.eps0)
     if config.adjoint == "implicit" and config.mask_softness_px == 0:
-        early, carry = jax.lax.stop_gradient((data, carry))
-        carry, early = jax.lax.scan(lambda c, _: round_(early, c, False), carry, length=config.t_max - 1)
+        values, carry = jax.lax.stop_gradient((data, carry))
+        carry, early = jax.lax.scan(lambda c, _: round_(values, c, False), carry, length=config.t_max - 1)
         cooled = jax.lax.fori_loop(0, config.t_max - 1, lambda _, c: _cool(schedule, *c), (schedule.delta0, schedule.eps0))
         (R, t, keep, _, _), last = round_(data, (*carry[:3], *cooled), True)
         Rs, ts, keeps, oks, steps = (jnp.concatenate([a, b[None]]) for a, b in zip(early, last))
@@ -185,7 +185,7 @@ def _salmpe_one(corr: Correspondences, schedule: Schedule, config: RefineConfig)
         # Every round carries a derivative: one scan over all of them, the last polished
         # under a cond on the round's index, so that a derivative traces and compiles one
         # round's body instead of two (the schedule tuning's gradient: docs/results.md,
-        # "2026-12-18 12:40").
+        # "2026-12-18 13:15").
         last = config.t_max - 1
         (R, t, keep, _, _), (Rs, ts, keeps, oks, steps) = jax.lax.scan(
             lambda c, k: round_(data, c, k == last), carry, jnp.arange(config.t_max)
