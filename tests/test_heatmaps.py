@@ -1,5 +1,7 @@
 """Heatmap targets, the eq. (2) and spatial-softmax losses and the sub-pixel decoders."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -82,7 +84,7 @@ def test_decode_to_image_maps_back_through_the_crop(name):
     uv = jnp.asarray(np.random.default_rng(2).uniform([200, 120], [260, 170], (1, 6, 2)))
     A = jnp.asarray(crop_affine(np.array([190.0, 110.0, 270.0, 180.0]), SIDE, 1.25, rotation_deg=25.0))[None]
     hm = gaussian_heatmaps(input_to_heatmap(apply_affine(A, uv), 4.0), 16, 16, 1.0)
-    got, conf = decode_to_image(make_decoder(name, radius=3), hm, A, SIDE)
+    got, conf = jax.jit(functools.partial(decode_to_image, make_decoder(name, radius=3)), static_argnums=2)(hm, A, SIDE)
     # One heatmap pixel is 4 window pixels = 4 * 80 * 1.25 / 64 = 6.25 image pixels.
     tol = {"argmax_quarter": 0.25, "soft_argmax": 0.05, "soft_argmax_window": 0.05, "dark": 0.05}[name] * 6.25
     assert np.abs(np.asarray(got - uv)).max() < tol
@@ -198,14 +200,16 @@ def _two_peaks(second: float):
 def test_peak_candidates_give_the_decoders_point_then_the_lesser_peaks(decoder):
     maps, centres = _two_peaks(0.3)
     decode = make_decoder(decoder, radius=3)
-    uv, conf = peak_candidates(maps, decode, n=3, radius=3, min_ratio=0.1)
+    # Jitted, as the nets' prediction functions call it (op by op: ~140 compilations).
+    candidates = jax.jit(peak_candidates, static_argnums=(1, 2, 3, 4))
+    uv, conf = candidates(maps, decode, 3, 3, 0.1)
     assert uv.shape == (1, 1, 3, 2) and conf.shape == (1, 1, 3)
-    np.testing.assert_array_equal(uv[0, 0, 0], decode(maps)[0, 0])
+    np.testing.assert_array_equal(uv[0, 0, 0], jax.jit(decode)(maps)[0, 0])
     np.testing.assert_allclose(uv[0, 0, 1], centres[1], atol=0.05)  # the 2-sigma window truncates the tails
     # Confidences are the peaks' pixel values (the blobs' sub-pixel centres lower them a little).
     assert conf[0, 0, 0] == maps.max() and 0.25 < conf[0, 0, 1] < 0.3
     # No third peak: NaN, confidence 0.
     assert np.all(np.isnan(uv[0, 0, 2])) and conf[0, 0, 2] == 0.0
     # A peak under min_ratio of the top is no candidate.
-    uv, conf = peak_candidates(_two_peaks(0.05)[0], decode, n=2, radius=3, min_ratio=0.1)
+    uv, conf = candidates(_two_peaks(0.05)[0], decode, 2, 3, 0.1)
     assert np.all(np.isnan(uv[0, 0, 1])) and conf[0, 0, 1] == 0.0

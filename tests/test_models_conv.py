@@ -104,8 +104,9 @@ def test_subpixel_up2_and_its_gradients_equal_the_transposed_conv(kernel, shape)
     def loss(subpixel, x, w):
         return jnp.sum(jnp.sin(conv_transpose_up2(x, w, subpixel)) * target)
 
-    ref = jax.value_and_grad(lambda x, w: loss(False, x, w), argnums=(0, 1))(x, w)
-    got = jax.value_and_grad(lambda x, w: loss(True, x, w), argnums=(0, 1))(x, w)
+    # Jitted: op by op, the two gradients were ~140 compilations of single operations.
+    ref = jax.jit(jax.value_and_grad(lambda x, w: loss(False, x, w), argnums=(0, 1)))(x, w)
+    got = jax.jit(jax.value_and_grad(lambda x, w: loss(True, x, w), argnums=(0, 1)))(x, w)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
     assert "lhs_dilation=(1, 1)" in str(jax.make_jaxpr(lambda x: conv_transpose_up2(x, w, True))(x))
