@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -116,14 +117,17 @@ def test_softmax_kl_net_predicts_from_its_softmax_maps_alone_and_in_an_ensemble(
     samples = [task.sample(int(i), None) for i in idx]
     images = np.stack([b["image"] for b in samples])
     affines = np.stack([b["affine"] for b in samples])
-    maps = softmax_maps(task.model.apply(variables, to_input(jnp.asarray(images)), train=False), cfg.heatmaps.sigma)
+    # The reference jitted: op by op, the nets' forward passes were ~160 compilations.
+    reference_maps = jax.jit(lambda v: softmax_maps(task.model.apply(v, to_input(jnp.asarray(images)), train=False),
+                                                    cfg.heatmaps.sigma))
+    maps = reference_maps(variables)
     expected_uv, expected_conf = decode_to_image(config_decoder(cfg.heatmaps), maps, jnp.asarray(affines), 64)
     np.testing.assert_allclose(uv, expected_uv, rtol=1e-6)  # float32 maps
     np.testing.assert_allclose(conf, expected_conf, rtol=1e-6)
     # The ensemble averages maps, not logits: a second model's maps change the mean map.
     other = init_variables(task.model, (1, 64, 64, 1), seed=1, scheme="he")
     _, conf2, _ = predict_all(task, cfg, stack_variables([variables, other]), idx, 4, 1, ensemble=True)
-    maps2 = softmax_maps(task.model.apply(other, to_input(jnp.asarray(images)), train=False), cfg.heatmaps.sigma)
+    maps2 = reference_maps(other)
     np.testing.assert_allclose(conf2, np.asarray(((maps + maps2) / 2).max(axis=(1, 2))), rtol=1e-6)
 
 
@@ -345,9 +349,10 @@ def test_the_detector_predicts_at_its_test_windows_too(tiny, capsys):
     assert wide.window == (192, 128) and samples[0]["image"].shape == (128, 192)
     A = np.stack([s["affine"] for s in samples])  # image -> window: x_w = a x + b, one a for both axes
     np.testing.assert_allclose(A[:, :, :2], 2 * np.stack([task.sample(i, None)["affine"] for i in idx])[:, :, :2])
-    out = detector_maps(wide.model.apply(variables, to_input(jnp.stack([s["image"] for s in samples])), train=False),
-                        "softmax_kl", det.sigma)
-    window_boxes, window_conf = decode_boxes(out, 192, det.radius, size_unit=96)
+    images = jnp.stack([s["image"] for s in samples])
+    window_boxes, window_conf = jax.jit(lambda v: decode_boxes(  # jitted: op by op, ~100 compilations
+        detector_maps(wide.model.apply(v, to_input(images), train=False), "softmax_kl", det.sigma),
+        192, det.radius, size_unit=96))(variables)
     expected = (np.asarray(window_boxes) - np.tile(A[:, :, 2], 2)) / A[:, :1, 0]
     np.testing.assert_allclose(boxes[:, 2], expected, rtol=1e-5, atol=1e-3)
     np.testing.assert_allclose(conf[:, 2], window_conf, rtol=1e-6)
