@@ -315,8 +315,9 @@ def test_rectangular_detector_window_letterboxes_the_image_at_its_aspect(tiny):
     flipped = dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, test_flips=4))
     _, conf4, _ = predict_all(task, flipped, variables, np.arange(4), 4, 1)
     images = np.stack([task.sample(i, None)["image"] for i in range(4)])
-    centre = lambda x: detector_maps(task.model.apply(variables, to_input(jnp.asarray(x)), train=False), "softmax_kl", cfg.detector.sigma)[..., 0]  # noqa: E731
-    mean = np.mean([np.flip(centre(np.flip(images, a)), a) for a in [(), (2,), (1,), (1, 2)]], 0)
+    centre = jax.jit(lambda x: detector_maps(task.model.apply(variables, to_input(x), train=False), "softmax_kl",
+                                             cfg.detector.sigma)[..., 0])  # jitted: one compilation, not one per op
+    mean = np.mean([np.flip(centre(jnp.asarray(np.flip(images, a))), a) for a in [(), (2,), (1,), (1, 2)]], 0)
     # An untrained net's maps are nearly flat: the views differ by ~1e-4, far above float32's.
     np.testing.assert_allclose(conf4, mean.max(axis=(1, 2)), rtol=2e-6)
     assert np.max(np.abs(conf4 / conf - 1)) > 1e-4
