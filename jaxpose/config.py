@@ -19,7 +19,7 @@ import yaml
 
 from jaxpose.errors import JaxposeInputError
 from jaxpose.pose.config import RefineConfig
-from jaxpose.train.config import DetectorConfig, HeatmapConfig, ModelConfig, TrainConfig
+from jaxpose.train.config import DetectorConfig, HeatmapConfig, ModelConfig, TrainConfig, _check_number
 
 T = TypeVar("T")
 
@@ -107,8 +107,8 @@ class AblationConfig:
             if not getattr(self, key) >= 0:
                 raise JaxposeInputError(f"{key} must be >= 0, got {getattr(self, key)!r}")
         for key in ("finetune_lr", "tune_lr", "mask_softness_px", "lmpe_delta"):
-            if not getattr(self, key) > 0:
-                raise JaxposeInputError(f"{key} must be > 0, got {getattr(self, key)!r}")
+            _check_number(key, getattr(self, key), 0.0)  # finite: an inf rate is no rate
+        _check_number("mix_pose_weight", self.mix_pose_weight, 0.0, low_ok=True)
 
 
 def _type_name(tp: Any) -> str:

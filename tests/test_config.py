@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from jaxpose.config import Config, config_to_dict, load_config, parse_overrides
+from jaxpose.config import AblationConfig, Config, config_to_dict, load_config, parse_overrides
 from jaxpose.errors import JaxposeInputError
 from jaxpose.train.config import HeatmapConfig
 
@@ -129,3 +129,16 @@ def test_heatmap_counts_from_python_are_integers(field, value):
 def test_heatmap_and_detector_numbers_are_checked_where_the_config_is_read(overrides, message):
     with pytest.raises(JaxposeInputError, match=message):
         load_config(overrides=overrides)
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["tune_lr=.inf"], "tune_lr must be a finite number > 0"),
+    (["finetune_lr=0"], "finetune_lr must be a finite number > 0"),
+    (["mask_softness_px=.nan"], "mask_softness_px must be a finite number > 0"),
+    (["mix_pose_weight=-1"], "mix_pose_weight must be a finite number >= 0"),
+    (["batch_size=0"], "batch_size must be >= 1"),
+])
+def test_ablation_settings_are_checked(overrides, message):
+    with pytest.raises(JaxposeInputError, match=message):
+        load_config(overrides=overrides, cls=AblationConfig)
+    assert load_config(overrides=["mix_pose_weight=0"], cls=AblationConfig).mix_pose_weight == 0
