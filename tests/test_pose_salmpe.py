@@ -364,3 +364,30 @@ def test_gradients_match_finite_differences_at_the_defaults(grad_problem, mode, 
         analytic = float(jnp.sum(jnp.where(jnp.isfinite(x), field(grads, name), 0.0) * v))
         assert abs(fd) > 1e-6, name  # the direction matters
         np.testing.assert_allclose(analytic, fd, rtol=1e-4, err_msg=name)
+
+
+@pytest.mark.slow  # the one-scan-with-a-cond path runs by default through the unrolled tuning gradient
+def test_smooth_mask_under_the_implicit_adjoint(grad_problem):
+    """With the smooth mask every round carries a derivative (one scan, the last round
+    polished under a cond): the implicit adjoint's gradient with respect to the landmarks is
+    finite and agrees with central differences. The earlier rounds are not at their optimum,
+    so the adjoint is only close there: 1e-3 relative (measured: 6.2e-4)."""
+    _, theta = grad_problem
+    corr = theta["corr"]
+    cfg = dataclasses.replace(GRAD_CFG, mask_softness_px=2.0)
+    w = np.random.default_rng(5).normal(size=7)
+
+    def loss(z):
+        res = salmpe_jit(dataclasses.replace(corr, points2d=z), Schedule.from_config(cfg), config=cfg)
+        return jnp.sum(res.q * w[:4]) + jnp.sum(res.t * w[4:])
+
+    z = jnp.where(jnp.isfinite(corr.points2d), corr.points2d, 0.0)
+    ok = np.isfinite(np.asarray(corr.points2d))
+    value_and_grad = jax.jit(jax.value_and_grad(lambda z: loss(jnp.where(ok, z, np.nan))))
+    _, g = value_and_grad(z)
+    assert np.all(np.isfinite(np.asarray(g)))
+    v = jnp.asarray(np.random.default_rng(6).normal(size=z.shape) * ok)
+    h = 1e-3
+    fd = (value_and_grad(z + h * v)[0] - value_and_grad(z - h * v)[0]) / (2 * h)
+    assert abs(float(fd)) > 1e-6
+    np.testing.assert_allclose(float(jnp.sum(g * v)), float(fd), rtol=1e-3)

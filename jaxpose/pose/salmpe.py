@@ -152,7 +152,7 @@ def _salmpe_one(corr: Correspondences, schedule: Schedule, config: RefineConfig)
     base_weight = conf if config.confidence_weighting else jnp.ones_like(conf)
     droppable = conf < config.gate_confidence if config.confidence_gate else jnp.ones_like(kept0)
 
-    def round_(data, carry, final: bool):
+    def round_(data, carry, final: bool | Bool[Array, ""]):
         z, X, K, dist, base_weight, schedule = data
         R, t, keep, delta, eps = carry
         problem = Problem(z, X, K, dist, base_weight * keep)
@@ -186,9 +186,9 @@ def _salmpe_one(corr: Correspondences, schedule: Schedule, config: RefineConfig)
         # under a cond on the round's index, so that a derivative traces and compiles one
         # round's body instead of two (the schedule tuning's gradient: docs/results.md,
         # "2026-12-18 13:15").
-        last = config.t_max - 1
+        final_round = config.t_max - 1
         (R, t, keep, _, _), (Rs, ts, keeps, oks, steps) = jax.lax.scan(
-            lambda c, k: round_(data, c, k == last), carry, jnp.arange(config.t_max)
+            lambda c, k: round_(data, c, k == final_round), carry, jnp.arange(config.t_max)
         )
 
     q = rotmat_to_quat(R)
