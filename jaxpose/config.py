@@ -19,7 +19,7 @@ import yaml
 
 from jaxpose.errors import JaxposeInputError
 from jaxpose.pose.config import RefineConfig
-from jaxpose.train.config import DetectorConfig, HeatmapConfig, ModelConfig, TrainConfig, _check_number
+from jaxpose.train.config import DetectorConfig, HeatmapConfig, ModelConfig, TrainConfig, _check_count, _check_number
 
 T = TypeVar("T")
 
@@ -100,12 +100,8 @@ class AblationConfig:
     workers: int = 2
 
     def __post_init__(self):
-        for key in ("batch_size", "tune_images"):
-            if not getattr(self, key) >= 1:
-                raise JaxposeInputError(f"{key} must be >= 1, got {getattr(self, key)!r}")
-        for key in ("finetune_steps", "tune_steps"):
-            if not getattr(self, key) >= 0:
-                raise JaxposeInputError(f"{key} must be >= 0, got {getattr(self, key)!r}")
+        for key, minimum in (("batch_size", 1), ("tune_images", 1), ("finetune_steps", 0), ("tune_steps", 0)):
+            _check_count(key, getattr(self, key), minimum)
         for key in ("finetune_lr", "tune_lr", "mask_softness_px", "lmpe_delta"):
             _check_number(key, getattr(self, key), 0.0)  # finite: an inf rate is no rate
         _check_number("mix_pose_weight", self.mix_pose_weight, 0.0, low_ok=True)

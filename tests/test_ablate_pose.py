@@ -122,6 +122,15 @@ def test_tuned_schedule_gradient_is_finite_and_nonzero(fold):
 # --- a small run folder -----------------------------------------------------------------------
 
 
+def noisy_landmarks(uv_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Held-out landmark predictions made of the truth: 0.3 px of noise, landmark 3 a gross
+    outlier (15 px off, confidence 0.3), the rest at confidence 0.9."""
+    uv = uv_true + 0.3 * np.random.default_rng(0).normal(size=uv_true.shape)
+    uv[:, 3] += 15.0
+    conf = np.where(np.arange(uv.shape[1]) == 3, 0.3, 0.9) * np.ones((len(uv), 1))
+    return uv, conf
+
+
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory):
     """A run folder as cv_fold leaves it after its refine stage, without training: held-out
@@ -144,10 +153,7 @@ def small_run(tmp_path_factory):
     ds = open_split(root, "train")
     _, held = fold_indices(len(ds), 2)
     truth = ground_truth(ds, TANGO_LANDMARKS, cfg.landmarks.margin)
-    rng = np.random.default_rng(0)
-    uv = truth.uv[held] + 0.3 * rng.normal(size=truth.uv[held].shape)
-    uv[:, 3] += 15.0
-    conf = np.where(np.arange(11) == 3, 0.3, 0.9) * np.ones((len(held), 1))
+    uv, conf = noisy_landmarks(truth.uv[held])
     init = ransac_pnp(uv, TANGO_LANDMARKS, ds.camera.K, ds.camera.dist, conf, POSE)
     refined = []
     corr = Correspondences.create(uv, TANGO_LANDMARKS, ds.camera, init.q, init.t, conf)
@@ -303,15 +309,13 @@ def test_cli_on_a_trained_tiny_run(tmp_path, capsys):
     cv_args = ["--config", str(tmp_path / "tiny.yaml"), "--fold", "2", "--out", str(run), "--no-progress"]
     assert cv_fold.main(cv_args) == 0
     # One-epoch nets give no usable pose (every held-out pose is invalid), and the landmark
-    # influences need valid ones: the held-out predictions become the truth with noise and one
-    # gross outlier per image (as in small_run: the schedule then moves S), and the pose stages
+    # influences need valid ones: the held-out predictions become small_run's (`noisy_landmarks`:
+    # the truth with noise and a gross outlier, so the schedule moves S), and the pose stages
     # run again on them. The nets (decoders, fine-tuning) stay the trained ones.
     truth = np.load(run / "ground_truth.npz")
     _, held = fold_indices(len(truth["uv"]), 2)
     lmp = dict(np.load(run / "landmarks_pred.npz"))
-    uv = truth["uv"][held] + 0.3 * np.random.default_rng(0).normal(size=lmp["uv"].shape)
-    uv[:, 3] += 15.0
-    conf = np.where(np.arange(11) == 3, 0.3, 0.9) * np.ones((len(held), 1))
+    uv, conf = noisy_landmarks(truth["uv"][held])
     np.savez(run / "landmarks_pred.npz", **{**lmp, "uv": uv, "confidence": conf})
     stages = json.loads((run / "stages.json").read_text())
     atomic_write_json(run / "stages.json", {k: v for k, v in stages.items() if k not in ("init", "refine", "score", "report")})
@@ -329,7 +333,7 @@ def test_cli_on_a_trained_tiny_run(tmp_path, capsys):
     grad = np.array(result["parts"]["refinement"]["result"]["tuning"]["grad_initial"])
     assert np.all(np.isfinite(grad))
     for name in ("schedule_tuning", "finetune_losses", "landmark_influence", "pose_calibration"):
-        image = cv2.imread(str(tmp_path / "run" / "figures" / f"{name}.png"))
+        image = cv2.imread(str(run / "figures" / f"{name}.png"))
         assert image is not None and image.std() > 0, name
-    md = (tmp_path / "run" / "ablation.md").read_text()
+    md = (run / "ablation.md").read_text()
     assert "## Decoders" in md and "## Refinement" in md and "## Fine-tuning" in md

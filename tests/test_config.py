@@ -117,28 +117,25 @@ def test_heatmap_counts_from_python_are_integers(field, value):
         HeatmapConfig(**{field: value})
 
 
-@pytest.mark.parametrize("overrides, message", [
-    (["heatmaps.sigma=0"], "heatmaps.sigma must be a finite number > 0"),
-    (["heatmaps.beta=0.5"], "heatmaps.beta must be a finite number >= 1"),
-    (["heatmaps.radius=0"], "heatmaps.radius must be an integer >= 1"),
-    (["heatmaps.dark_blur_sigma=-1"], "heatmaps.dark_blur_sigma must be a finite number >= 0"),
-    (["detector.sigma=.inf"], "detector.sigma must be a finite number > 0"),
-    (["detector.size_weight=-1"], "detector.size_weight must be a finite number >= 0"),
-    (["detector.radius=0"], "detector.radius must be an integer >= 1"),
+@pytest.mark.parametrize("cls, overrides, message", [
+    (Config, ["heatmaps.sigma=0"], "heatmaps.sigma must be a finite number > 0"),
+    (Config, ["heatmaps.beta=0.5"], "heatmaps.beta must be a finite number >= 1"),
+    (Config, ["heatmaps.radius=0"], "heatmaps.radius must be an integer >= 1"),
+    (Config, ["heatmaps.dark_blur_sigma=-1"], "heatmaps.dark_blur_sigma must be a finite number >= 0"),
+    (Config, ["detector.sigma=.inf"], "detector.sigma must be a finite number > 0"),
+    (Config, ["detector.size_weight=-1"], "detector.size_weight must be a finite number >= 0"),
+    (Config, ["detector.radius=0"], "detector.radius must be an integer >= 1"),
+    (AblationConfig, ["tune_lr=.inf"], "tune_lr must be a finite number > 0"),
+    (AblationConfig, ["finetune_lr=0"], "finetune_lr must be a finite number > 0"),
+    (AblationConfig, ["mask_softness_px=.nan"], "mask_softness_px must be a finite number > 0"),
+    (AblationConfig, ["mix_pose_weight=-1"], "mix_pose_weight must be a finite number >= 0"),
+    (AblationConfig, ["batch_size=0"], "batch_size must be an integer >= 1"),
+    (AblationConfig, ["tune_steps=-1"], "tune_steps must be an integer >= 0"),
 ])
-def test_heatmap_and_detector_numbers_are_checked_where_the_config_is_read(overrides, message):
+def test_numbers_are_checked_where_the_config_is_read(cls, overrides, message):
     with pytest.raises(JaxposeInputError, match=message):
-        load_config(overrides=overrides)
+        load_config(overrides=overrides, cls=cls)
 
 
-@pytest.mark.parametrize("overrides, message", [
-    (["tune_lr=.inf"], "tune_lr must be a finite number > 0"),
-    (["finetune_lr=0"], "finetune_lr must be a finite number > 0"),
-    (["mask_softness_px=.nan"], "mask_softness_px must be a finite number > 0"),
-    (["mix_pose_weight=-1"], "mix_pose_weight must be a finite number >= 0"),
-    (["batch_size=0"], "batch_size must be >= 1"),
-])
-def test_ablation_settings_are_checked(overrides, message):
-    with pytest.raises(JaxposeInputError, match=message):
-        load_config(overrides=overrides, cls=AblationConfig)
+def test_a_zero_pose_weight_is_a_setting():
     assert load_config(overrides=["mix_pose_weight=0"], cls=AblationConfig).mix_pose_weight == 0
