@@ -102,6 +102,7 @@ detector:
     workers: 4
     prefetch: 4
     log_every: 20
+    bn_stats_images: 0
   input_size: 512
   input_height: null
   loss: mse
@@ -140,6 +141,7 @@ train:
   workers: 4
   prefetch: 4
   log_every: 20
+  bn_stats_images: 0
 pose:
   conf_threshold: 0.23
   ransac_reproj_px: 3.0

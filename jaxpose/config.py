@@ -17,9 +17,9 @@ from typing import Any, Literal, Sequence, TypeVar
 
 import yaml
 
-from jaxpose.errors import JaxposeInputError
+from jaxpose.errors import JaxposeInputError, check_count, check_number
 from jaxpose.pose.config import RefineConfig
-from jaxpose.train.config import DetectorConfig, HeatmapConfig, ModelConfig, TrainConfig, _check_count, _check_number
+from jaxpose.train.config import DetectorConfig, HeatmapConfig, ModelConfig, TrainConfig
 
 T = TypeVar("T")
 
@@ -101,10 +101,10 @@ class AblationConfig:
 
     def __post_init__(self):
         for key, minimum in (("batch_size", 1), ("tune_images", 1), ("finetune_steps", 0), ("tune_steps", 0)):
-            _check_count(key, getattr(self, key), minimum)
+            check_count(key, getattr(self, key), minimum)
         for key in ("finetune_lr", "tune_lr", "mask_softness_px", "lmpe_delta"):
-            _check_number(key, getattr(self, key), 0.0)  # finite: an inf rate is no rate
-        _check_number("mix_pose_weight", self.mix_pose_weight, 0.0, low_ok=True)
+            check_number(key, getattr(self, key), 0.0)  # finite: an inf rate is no rate
+        check_number("mix_pose_weight", self.mix_pose_weight, 0.0, low_ok=True)
 
 
 def _type_name(tp: Any) -> str:

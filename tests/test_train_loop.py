@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -18,9 +19,11 @@ from jaxpose.train.checkpoint import Checkpoints, config_differences
 from jaxpose.train.config import HeatmapConfig, ModelConfig, TrainConfig
 from jaxpose.train.ensemble import ensemble_heatmaps, stack_variables
 from jaxpose.train.loader import Loader
-from jaxpose.train.loop import TrainingDiverged, train
+from jaxpose.data.crops import colour_jitter
+from jaxpose.train.loop import PRECISE_BN_FILE, TrainingDiverged, precise_batch_stats, train
+from jaxpose.train.sharding import batch_mesh
 from jaxpose.train.state import lr_schedule
-from jaxpose.train.tasks import ground_truth, landmark_task, predict_all
+from jaxpose.train.tasks import ground_truth, landmark_task, predict_all, to_input
 
 TINY = ModelConfig(width=8, stage1_planes=8, stage1_blocks=1, stage_modules=(1, 1), stage_blocks=(1, 1), head="quarter")
 
@@ -132,6 +135,55 @@ def test_corrupt_image_is_skipped_and_logged(tiny, tmp_path, caplog):
     assert batch.skipped == 1 and "skipping image" in caplog.text
     np.testing.assert_array_equal(batch.arrays["valid"], [1, 0, 1, 1])
     assert not batch.arrays["image"][1].any() and batch.arrays["image"][0].any()
+
+
+def test_precise_bn_statistics_are_the_mean_of_the_batches_own(tiny, uninterrupted):
+    cfg, _, task, train_idx, _ = tiny
+    _, state = uninterrupted
+    batches = list(Loader(task.sample, train_idx, 4, cfg.train.seed).iterate(5, 7))
+    key = jax.random.key(3)
+    stats = precise_batch_stats(state, batches, cfg.train.augment, batch_mesh(), key)
+    # The stem's first BatchNorm, from its input as captured in each batch's train-mode pass.
+    aug = cfg.train.augment
+
+    @jax.jit
+    def stem_conv(image, step):
+        images = colour_jitter(jax.random.fold_in(key, step), to_input(image), aug.brightness, aug.contrast)
+        _, out = state.apply_fn(state.variables, images, train=True, mutable=["batch_stats", "intermediates"],
+                                capture_intermediates=True)
+        return out["intermediates"]["ConvBN_0"]["Conv_0"]["__call__"][0]
+
+    means, variances = [], []
+    for b in batches:
+        x = np.asarray(stem_conv(b.arrays["image"], b.step), np.float64)
+        means.append(x.mean(axis=(0, 1, 2)))
+        variances.append(x.var(axis=(0, 1, 2)))
+    first = stats["ConvBN_0"]["BatchNorm_0"]
+    np.testing.assert_allclose(first["mean"], np.mean(means, axis=0), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(first["var"], np.mean(variances, axis=0), rtol=1e-4, atol=1e-6)
+    assert jax.tree.structure(stats) == jax.tree.structure(state.batch_stats)
+    assert not _same(stats, state.batch_stats)
+
+
+def test_precise_bn_is_computed_once_and_stored_beside_the_checkpoints(tiny, uninterrupted, tmp_path, monkeypatch):
+    cfg, _, task, train_idx, _ = tiny
+    src, state = uninterrupted
+    shutil.copytree(src, tmp_path, dirs_exist_ok=True)
+    precise = dataclasses.replace(cfg.train, bn_stats_images=8)
+    run = dataclasses.replace(cfg, train=precise)
+
+    def resume(train_cfg):
+        return train(task, train_cfg, train_idx, tmp_path, config=config_to_dict(run), resume=True, progress=False)
+
+    first = resume(precise)  # the finished run resumes: no step, the statistics only
+    assert (tmp_path / PRECISE_BN_FILE).exists()
+    assert _same(first.params, state.params) and not _same(first.batch_stats, state.batch_stats)
+    monkeypatch.setattr("jaxpose.train.loop.precise_batch_stats", lambda *a: pytest.fail("recomputed"))
+    assert _same(resume(precise).batch_stats, first.batch_stats)
+    assert _same(resume(cfg.train).batch_stats, state.batch_stats)  # 0: the running averages
+    monkeypatch.undo()
+    other = resume(dataclasses.replace(precise, bn_stats_images=4))  # another setting: recomputed
+    assert not _same(other.batch_stats, first.batch_stats)
 
 
 def test_loss_falls_when_overfitting_a_few_crops(tiny, tmp_path):

@@ -7,7 +7,7 @@ import dataclasses
 import math
 from typing import Literal
 
-from jaxpose.errors import JaxposeInputError
+from jaxpose.errors import JaxposeInputError, check_count, check_number
 from jaxpose.models.hrnet import INPUT_MULTIPLE, check_head_channels, check_upsample
 
 
@@ -100,13 +100,13 @@ class HeatmapConfig:
 
     def __post_init__(self):
         _check_input_side("heatmaps.input_size", self.input_size)
-        _check_number("heatmaps.coord_weight", self.coord_weight, 0, low_ok=True)
-        _check_number("heatmaps.sigma", self.sigma, 0)
-        _check_number("heatmaps.beta", self.beta, 1, low_ok=True)
-        _check_number("heatmaps.dark_blur_sigma", self.dark_blur_sigma, 0, low_ok=True)
-        _check_count("heatmaps.radius", self.radius, 1)
-        _check_count("heatmaps.recrop", self.recrop, 0)
-        _check_count("heatmaps.candidates", self.candidates, 1)
+        check_number("heatmaps.coord_weight", self.coord_weight, 0, low_ok=True)
+        check_number("heatmaps.sigma", self.sigma, 0)
+        check_number("heatmaps.beta", self.beta, 1, low_ok=True)
+        check_number("heatmaps.dark_blur_sigma", self.dark_blur_sigma, 0, low_ok=True)
+        check_count("heatmaps.radius", self.radius, 1)
+        check_count("heatmaps.recrop", self.recrop, 0)
+        check_count("heatmaps.candidates", self.candidates, 1)
         for key in ("first_margin", "chain_rotation_deg"):  # lists from Python, not the config loader
             if isinstance(getattr(self, key), list):
                 object.__setattr__(self, key, tuple(getattr(self, key)))
@@ -178,19 +178,21 @@ class TrainConfig:
     workers: int = 4  # loader threads
     prefetch: int = 4  # batches in flight
     log_every: int = 20  # steps between JSONL records
+    # After the last step, each BatchNorm's statistics become the mean of its batch statistics
+    # over this many training samples (train-mode passes at the training batch size and
+    # augmentation: "precise BN"), instead of the running averages, which momentum 0.9 keeps
+    # over the last ~20 batches. 0: the running averages (the paper's). Computed once after
+    # training and stored beside the checkpoints (jaxpose.train.loop).
+    bn_stats_images: int = 0
 
-
-def _check_count(name: str, value, minimum: int) -> None:
-    """An integer setting (not a bool, which Python counts as one) of at least ``minimum``."""
-    if not (isinstance(value, int) and not isinstance(value, bool) and value >= minimum):
-        raise JaxposeInputError(f"{name} must be an integer >= {minimum}, got {value!r}")
-
-
-def _check_number(name: str, value, low: float, low_ok: bool = False) -> None:
-    """A finite number above ``low`` (or equal to it, with ``low_ok``)."""
-    if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-            and (value >= low if low_ok else value > low)):
-        raise JaxposeInputError(f"{name} must be a finite number {'>=' if low_ok else '>'} {low}, got {value!r}")
+    def __post_init__(self):
+        # The name alone: this section is ``train`` or ``detector.train``.
+        check_count("bn_stats_images", self.bn_stats_images, 0)
+        if 0 < self.bn_stats_images < self.batch_size:
+            raise JaxposeInputError(
+                f"bn_stats_images = {self.bn_stats_images} holds no batch of batch_size = {self.batch_size}: "
+                "give at least one batch, or 0 for the running averages"
+            )
 
 
 def _input_side(value) -> bool:
@@ -244,9 +246,9 @@ class DetectorConfig:
 
     def __post_init__(self):
         _check_input_side("detector.input_size", self.input_size)
-        _check_number("detector.sigma", self.sigma, 0)
-        _check_number("detector.size_weight", self.size_weight, 0, low_ok=True)
-        _check_count("detector.radius", self.radius, 1)
+        check_number("detector.sigma", self.sigma, 0)
+        check_number("detector.size_weight", self.size_weight, 0, low_ok=True)
+        check_count("detector.radius", self.radius, 1)
         if self.input_height is not None:
             _check_input_side("detector.input_height", self.input_height)
         try:  # lists from Python, not the config loader
@@ -264,10 +266,10 @@ class DetectorConfig:
         object.__setattr__(self, "test_windows", windows)
         if self.test_flips not in (1, 2, 4):
             raise JaxposeInputError(f"detector.test_flips must be 1, 2 or 4, got {self.test_flips!r}")
-        _check_count("detector.box_candidates", self.box_candidates, 1)
-        _check_number("detector.box_nms_radius", self.box_nms_radius, 0)
-        _check_number("detector.box_switch_ratio", self.box_switch_ratio, 1, low_ok=True)
-        _check_count("detector.box_check_passes", self.box_check_passes, 1)
+        check_count("detector.box_candidates", self.box_candidates, 1)
+        check_number("detector.box_nms_radius", self.box_nms_radius, 0)
+        check_number("detector.box_switch_ratio", self.box_switch_ratio, 1, low_ok=True)
+        check_count("detector.box_check_passes", self.box_check_passes, 1)
 
     @property
     def window(self) -> tuple[int, int]:
@@ -286,10 +288,11 @@ class DetectorConfig:
 
 
 # Changing these between a run and its resume does not change the trained weights (conv_path,
-# up2_path, block_outputs: the same maths, up to float rounding).
+# up2_path, block_outputs: the same maths, up to float rounding; bn_stats_images acts after the
+# last step).
 RUNTIME_FIELDS = (
     "checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop", "candidates", "candidate_min_ratio",
     "first_margin", "recrop_margin", "chain_rotation_deg", "test_rotations", "test_flips",
     "box_candidates", "box_nms_radius", "box_switch_ratio", "box_check_passes", "test_windows",
-    "conv_path", "up2_path", "block_outputs", "cache_mb",
+    "conv_path", "up2_path", "block_outputs", "cache_mb", "bn_stats_images",
 )

@@ -13,20 +13,24 @@ import logging
 import math
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+from flax import serialization
 from tqdm import tqdm
 
 from jaxpose import compilation
 from jaxpose.data.crops import colour_jitter
 from jaxpose.distributed import is_writer
 from jaxpose.errors import JaxposeInputError
+from jaxpose.io import atomic_write
 from jaxpose.models import init_variables
+from jaxpose.models.hrnet import BN_MOMENTUM
 from jaxpose.train.checkpoint import Checkpoints
 from jaxpose.train.config import AugmentConfig, TrainConfig
-from jaxpose.train.loader import Loader
+from jaxpose.train.loader import Batch, Loader
 from jaxpose.train.sharding import (
     batch_mesh,
     batch_sharding,
@@ -41,6 +45,9 @@ from jaxpose.train.state import TrainState, lr_schedule, make_optimizer
 from jaxpose.train.tasks import Task, to_input
 
 logger = logging.getLogger(__name__)
+
+
+PRECISE_BN_FILE = "batch_stats_precise.msgpack"  # beside the checkpoints (train.bn_stats_images)
 
 
 class TrainingDiverged(RuntimeError):
@@ -70,6 +77,61 @@ def _train_step(loss_of: Callable, augment: AugmentConfig, mesh) -> Callable:
 
     repl = replicated(mesh)
     return jax.jit(step, in_shardings=(repl, batch_sharding(mesh), repl), out_shardings=(repl, repl))
+
+
+def precise_batch_stats(state: TrainState, batches: Iterable[Batch], augment: AugmentConfig, mesh, key: jax.Array):
+    """Each BatchNorm's statistics as the mean over ``batches`` of the batch statistics a
+    train-mode pass computes ("precise BN"; the batches' augmentation as in training)."""
+    stats_of = _batch_stats(augment, mesh)
+    total, n = None, 0
+    for batch in batches:
+        stats = stats_of(state, put_batch(batch.arrays, mesh), key, batch.step)
+        total = stats if total is None else jax.tree.map(jnp.add, total, stats)
+        n += 1
+    if not n:
+        raise ValueError("precise_batch_stats: no batch given")
+    return jax.tree.map(lambda s: s / n, total)
+
+
+@functools.lru_cache(maxsize=16)
+def _batch_stats(augment: AugmentConfig, mesh) -> Callable:
+    def stats(state: TrainState, batch: dict, key: jax.Array, step: jax.Array):
+        images = colour_jitter(jax.random.fold_in(key, step), to_input(batch["image"]), augment.brightness, augment.contrast)
+        # From zero running statistics flax's update, momentum x running + (1 - momentum) x
+        # batch, leaves (1 - momentum) x the batch's own statistics.
+        zeros = jax.tree.map(jnp.zeros_like, state.batch_stats)
+        _, updates = state.apply_fn({"params": state.params, "batch_stats": zeros}, images, train=True, mutable=["batch_stats"])
+        return jax.tree.map(lambda s: s / (1 - BN_MOMENTUM), updates["batch_stats"])
+
+    repl = replicated(mesh)
+    return jax.jit(stats, in_shardings=(repl, batch_sharding(mesh), repl, repl), out_shardings=repl)
+
+
+def _with_precise_batch_stats(
+    state: TrainState, task: Task, cfg: TrainConfig, loader: Loader, total: int, mesh, key: jax.Array, path: Path
+) -> TrainState:
+    """``state`` with precise BN statistics (``train.bn_stats_images``) from the batches after
+    the last step's: read from ``path`` if it holds those of these parameters, else computed
+    and written there."""
+    n_batches = cfg.bn_stats_images // cfg.batch_size
+    local = to_local(state)
+    # The parameters' sum tells a retrained net in the same folder from the one the file is of.
+    meta = {"step": int(local.step), "batches": n_batches, "batch_size": cfg.batch_size,
+            "params_sum": float(sum(np.asarray(x, np.float64).sum() for x in jax.tree.leaves(local.params)))}
+    if path.exists():
+        saved = serialization.msgpack_restore(path.read_bytes())
+        if saved.get("meta") == meta:
+            stats = serialization.from_state_dict(local.batch_stats, saved["batch_stats"])
+            return state.replace(batch_stats=put_replicated(stats, mesh))
+        logger.info("%s: %s holds BN statistics of other parameters or settings: recomputing them", task.name, path)
+    t0 = time.perf_counter()
+    stats = precise_batch_stats(state, loader.iterate(total, total + n_batches), cfg.augment, mesh, key)
+    logger.info("%s: BN statistics from %d training batches of %d (precise BN), %.1f s",
+                task.name, n_batches, cfg.batch_size, time.perf_counter() - t0)
+    if is_writer():
+        blob = serialization.msgpack_serialize({"meta": meta, "batch_stats": serialization.to_state_dict(to_local(stats))})
+        atomic_write(path, lambda p: p.write_bytes(blob))
+    return state.replace(batch_stats=stats)
 
 
 def initial_state(task: Task, cfg: TrainConfig, steps_per_epoch: int) -> TrainState:
@@ -156,6 +218,8 @@ def train(
             if on_step is not None:
                 on_step(step)
         bar.close()
+        if cfg.bn_stats_images:
+            state = _with_precise_batch_stats(state, task, cfg, loader, total, mesh, key, out_dir / PRECISE_BN_FILE)
         return to_local(state)
     finally:
         ckpt.close()
