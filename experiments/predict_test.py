@@ -92,7 +92,9 @@ def predict_split(cfg: Config, ds, points, det_vars, lm_vars, progress: bool = T
     init, chosen_conf, depth = cv_fold.initial_poses(cfg, ds.camera, points, uv, conf, boxes)
     corr = Correspondences.create(init.refinement_points(cfg.pose), points, ds.camera, init.q, init.t, chosen_conf, depth)
     res = salmpe(corr, config=cfg.pose)
-    return {"q": np.asarray(res.q), "t": np.asarray(res.t), "readable": ok & box_ok, "valid": np.asarray(res.valid)}
+    q, valid = np.asarray(res.q), np.asarray(res.valid)
+    t, _ = cv_fold.box_fallback(cfg, ds.camera, points, q, np.asarray(res.t), valid, uv[:, :, 0] if uv.ndim == 4 else uv)
+    return {"q": q, "t": t, "readable": ok & box_ok, "valid": valid}
 
 
 def run(run_dir: Path, out: Path, progress: bool = True) -> dict:

@@ -25,17 +25,20 @@ def project_landmarks(
 
 
 def landmark_boxes(
-    uv: Float[Array, "b n 2"], camera: Camera, margin: float = 0.1
+    uv: Float[Array, "b n 2"], camera: Camera, margin: float = 0.1, clip: bool = True
 ) -> Float[Array, "b 4"]:
     """Relaxed, clipped bounding boxes of the projected landmarks.
 
     Every landmark counts, in frame or not, so a satellite cut by the image border gets the
-    box of its visible part rather than of its in-frame landmarks only.
+    box of its visible part rather than of its in-frame landmarks only. ``clip=False``: the
+    relaxed box itself, reaching past the frame.
     """
     lo = jnp.min(uv, axis=-2)
     hi = jnp.max(uv, axis=-2)
     pad = margin * (hi - lo)
     lo, hi = lo - pad, hi + pad
+    if not clip:
+        return jnp.concatenate([lo, hi], axis=-1)
     limit = jnp.array([camera.width - 0.5, camera.height - 0.5], dtype=uv.dtype)
     lo = jnp.clip(lo, -0.5, limit)
     hi = jnp.clip(hi, -0.5, limit)

@@ -97,6 +97,12 @@ class RefineConfig:
     valid_max_depth_m: float = 500.0
     valid_max_condition: float = 1e8
     valid_max_rms_px: float = 10.0
+    # Fallback for untrusted poses (not in the paper): a refined pose flagged invalid whose
+    # projected model box (grown by landmarks.margin) has an IoU below this with the box of the
+    # predicted landmarks gets its translation fitted to that box, its rotation kept
+    # (jaxpose.pose.box_fit): on four points SA-LMPE can slide such a pose along the line of
+    # sight to two or three times the distance. 0: off.
+    box_fallback_iou: float = 0.0
 
     def __post_init__(self):
         choices = {
@@ -130,6 +136,8 @@ class RefineConfig:
             raise JaxposeInputError(
                 f"pose.ransac_depth_range_m must be (min, max) with 0 <= min < max, got {self.ransac_depth_range_m!r}"
             )
+        if not 0 <= self.box_fallback_iou <= 1:
+            raise JaxposeInputError(f"pose.box_fallback_iou must be in [0, 1] (0: off), got {self.box_fallback_iou!r}")
         for key in ("lambda_delta", "lambda_eps"):
             if not 0 < getattr(self, key) <= 1:
                 raise JaxposeInputError(f"pose.{key} must be in (0, 1], got {getattr(self, key)!r}")
