@@ -29,7 +29,8 @@ def tiny_args(tmp_path, root):
                 f"detector: {{input_size: 64, input_height: 32, test_windows: [[96, 64]], loss: softmax_kl, "
                 f"box_candidates: 2, model: {TINY_NET}, "
                 f"train: {TINY_TRAIN}}}",
-                "pose: {max_lm_steps: 3}",
+                # The quick config's fallback for invalid poses (one-epoch nets give many).
+                "pose: {max_lm_steps: 3, box_fallback_iou: 0.8}",
             ]
         )
     )
@@ -133,6 +134,12 @@ def test_refined_poses_score_against_the_labels(killed_then_resumed):
     m = json.loads((tmp / "run" / "metrics.json").read_text())
     got = pose_report(ds.q[held][valid], ds.t[held][valid], ref["q"][valid], ref["t"][valid])
     assert got["S"] == pytest.approx(m["refined"]["S"])
+    # The box fallback took only invalid poses' translations (their rotations are SA-LMPE's).
+    fitted = ref["box_fitted"]
+    # (The one-epoch nets put every landmark at one point, whose box fixes nothing: the fit's
+    # own cases are tests/test_pose_box_fit.py's.)
+    assert fitted.dtype == bool and not (fitted & ref["valid"]).any()
+    assert json.loads((tmp / "run" / "stages.json").read_text())["refine"]["summary"]["box_fitted"] == int(fitted.sum())
 
 
 @pytest.mark.parametrize("windows, checked", [("[]", None), ("[[96, 64]]", [0, 2])])
