@@ -63,9 +63,9 @@ from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry import project
 from jaxpose.io import atomic_write, atomic_write_json, atomic_write_text
 from jaxpose.landmarks import landmark_boxes, read_annotations, read_landmarks
-from jaxpose.metrics import box_iou, iou_report, pose_report
+from jaxpose.metrics import iou_report, pose_report
 from jaxpose.pose import Correspondences, ransac_pnp, salmpe
-from jaxpose.pose.box_fit import fit_translation_to_box
+from jaxpose.pose.box_fit import box_fallback
 from jaxpose.pose.ransac import PnPInit
 from jaxpose.pose.depth_prior import box_depth_range
 from jaxpose.report import figures, tables
@@ -272,22 +272,6 @@ def initial_poses(cfg: Config, camera, points: np.ndarray, uv: np.ndarray, conf:
     return init, chosen_conf, depth
 
 
-def box_fallback(cfg: Config, camera, points: np.ndarray, q: np.ndarray, t: np.ndarray, valid: np.ndarray,
-                 uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(t, fitted): ``pose.box_fallback_iou``'s translations. Where a pose is invalid and its
-    projected model box has an IoU below that with the box of the predicted landmarks ``uv``
-    (B, N, 2), the translation fitted to that box (jaxpose.pose.box_fit); elsewhere ``t``."""
-    iou_below, margin = cfg.pose.box_fallback_iou, cfg.landmarks.margin
-    if not iou_below:
-        return t, np.zeros(len(t), bool)
-    X = jnp.broadcast_to(jnp.asarray(points), (len(q),) + points.shape)
-    target = landmark_boxes(jnp.asarray(uv), camera, margin)
-    own = landmark_boxes(project(jnp.asarray(q), jnp.asarray(t), X, camera), camera, margin)
-    fitted_t, fitted = fit_translation_to_box(jnp.asarray(q), jnp.asarray(t), jnp.asarray(points), target, camera, margin)
-    use = ~valid & (np.asarray(box_iou(own, target)) < iou_below) & np.asarray(fitted)
-    return np.where(use[:, None], np.asarray(fitted_t), t), use
-
-
 def crop_boxes(run_dir: Path) -> np.ndarray:
     """The held-out boxes the landmarks' first crops were cut from (the checked ones); in runs
     from before they were stored, the detector's top boxes."""
@@ -324,7 +308,8 @@ def stage_refine(cfg, ds, points, run_dir: Path) -> dict:
     with np.load(run_dir / "landmarks_pred.npz") as f:
         uv = f["uv"]
     # box_fitted: the invalid poses whose translation pose.box_fallback_iou took from the landmarks' box.
-    out["t"], out["box_fitted"] = box_fallback(cfg, ds.camera, points, out["q"], out["t"], out["valid"], uv)
+    out["t"], out["box_fitted"] = box_fallback(out["q"], out["t"], out["valid"], points, uv, ds.camera,
+                                               cfg.landmarks.margin, cfg.pose.box_fallback_iou)
     atomic_write(run_dir / "refined.npz", lambda p: np.savez(p, **out))
     return {"seconds_with_compile": seconds, "valid_rate": float(out["valid"].mean()),
             "lm_converged_rate": float(out["lm_converged"].mean()), "box_fitted": int(out["box_fitted"].sum())}

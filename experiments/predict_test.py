@@ -31,6 +31,7 @@ from jaxpose.io import atomic_write_json
 from jaxpose.landmarks import read_landmarks
 from jaxpose.metrics import write_submission
 from jaxpose.pose import Correspondences, salmpe
+from jaxpose.pose.box_fit import box_fallback
 from jaxpose.train.ensemble import stack_variables
 from jaxpose.train.loop import train
 from jaxpose.train.tasks import (
@@ -93,7 +94,8 @@ def predict_split(cfg: Config, ds, points, det_vars, lm_vars, progress: bool = T
     corr = Correspondences.create(init.refinement_points(cfg.pose), points, ds.camera, init.q, init.t, chosen_conf, depth)
     res = salmpe(corr, config=cfg.pose)
     q, valid = np.asarray(res.q), np.asarray(res.valid)
-    t, _ = cv_fold.box_fallback(cfg, ds.camera, points, q, np.asarray(res.t), valid, uv[:, :, 0] if uv.ndim == 4 else uv)
+    t, _ = box_fallback(q, np.asarray(res.t), valid, points, uv[:, :, 0] if uv.ndim == 4 else uv, ds.camera,
+                        cfg.landmarks.margin, cfg.pose.box_fallback_iou)
     return {"q": q, "t": t, "readable": ok & box_ok, "valid": valid}
 
 

@@ -7,9 +7,12 @@ confidence (B, N), optional q_init (B, 4) and t_init (B, 3) (both or neither), o
 depth_range (B, 2): the (min, max) depth t_z in metres each image's box allows
 (jaxpose.pose.depth_prior.box_depth_range; rows 0 <= min <= max, no NaN), which bounds
 RANSAC's hypotheses and SA-LMPE's poses (a pose beyond it is moved onto the nearer bound
-along its ray, valid False). Output npz:
+along its ray, valid False), optional image_size (2,): the frame's (width, height) in
+pixels, needed by ``pose.box_fallback_iou`` (the invalid poses' translations fitted to the
+box of their points2d, grown by the ground truth's default margin). Output npz:
 q, t, q_init, t_init, inliers, valid (the pose is usable: jaxpose.pose.validity, the
-``pose.valid_*`` settings), lm_converged (the final round's LM met its tolerance), pose_std.
+``pose.valid_*`` settings), lm_converged (the final round's LM met its tolerance), pose_std,
+box_fitted (the translations the box fallback replaced).
 An image whose landmarks are degenerate keeps its initial pose, with valid False. The config file's ``pose:`` section and
 ``--set pose.key=value`` (or ``--set key=value``) set RefineConfig. The last stdout line is
 the JSON of the timings in seconds: init_s, compile_s, refine_s (without compilation).
@@ -29,10 +32,11 @@ import jax
 import numpy as np
 
 from experiments.cli import parse_args, run_and_report
-from jaxpose.config import load_config
+from jaxpose.config import LandmarksConfig, load_config
 from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry import Camera
 from jaxpose.io import atomic_write
+from jaxpose.pose.box_fit import box_fallback
 from jaxpose.pose.config import RefineConfig
 from jaxpose.pose.ransac import ransac_pnp
 from jaxpose.pose.correspondences import Correspondences
@@ -41,7 +45,7 @@ from jaxpose.pose.salmpe import Schedule, salmpe_jit
 from jaxpose.pose.sharded import host_device_flag, pad_batch, place, refine_mesh, sharded_salmpe_jit
 
 REQUIRED = ("points2d", "points3d", "K")
-OPTIONAL = ("confidence", "q_init", "t_init", "depth_range")
+OPTIONAL = ("confidence", "q_init", "t_init", "depth_range", "image_size")
 
 
 def load_refine_config(path: str | None, overrides: list[str]) -> RefineConfig:
@@ -78,7 +82,8 @@ def load_correspondences(path: str | Path) -> dict:
             "points3d": _array(data, "points3d", 2, (3,)),
             "K": _array(data, "K", 2, (3, 3)),
         }
-        shapes = {"confidence": (2, ()), "q_init": (2, (4,)), "t_init": (2, (3,)), "depth_range": (2, (2,))}
+        shapes = {"confidence": (2, ()), "q_init": (2, (4,)), "t_init": (2, (3,)), "depth_range": (2, (2,)),
+                  "image_size": (1, (2,))}
         for key, (ndim, last) in shapes.items():
             if key in data.files:
                 out[key] = _array(data, key, ndim, last)
@@ -95,6 +100,8 @@ def load_correspondences(path: str | Path) -> dict:
         raise JaxposeInputError(f"{path}: 'K' is not finite: {out['K'].tolist()}")
     if not np.all(np.isfinite(out["points3d"])):
         raise JaxposeInputError(f"{path}: 'points3d' has non-finite landmarks (they are shared by every image)")
+    if "image_size" in out and not (np.all(out["image_size"] >= 1) and np.all(out["image_size"] == np.round(out["image_size"]))):
+        raise JaxposeInputError(f"{path}: 'image_size' must be the frame's (width, height) in whole pixels, got {out['image_size'].tolist()}")
     if "depth_range" in out:
         # Checked here, before RANSAC runs: SA-LMPE takes no NaN row (ransac_pnp would read one
         # as "no prior"), so the file is rejected before anything is computed.
@@ -111,8 +118,12 @@ def refine_file(input_path: str, output_path: str, config: RefineConfig, devices
     jax.config.update("jax_enable_x64", True)  # before any array; float32 stays available as pose.dtype
     mesh = refine_mesh(devices) if devices > 1 else None
     arrays = load_correspondences(input_path)
-    # The image size plays no part in the refinement; the principal point's double stands in.
-    size = (max(1, round(2 * arrays["K"][0, 2])), max(1, round(2 * arrays["K"][1, 2])))
+    if config.box_fallback_iou and "image_size" not in arrays:
+        raise JaxposeInputError(f"{input_path}: pose.box_fallback_iou needs the 'image_size' array (width, height)")
+    if "image_size" in arrays:
+        size = tuple(int(v) for v in arrays["image_size"])
+    else:  # the image size plays no part in the refinement; the principal point's double stands in
+        size = (max(1, round(2 * arrays["K"][0, 2])), max(1, round(2 * arrays["K"][1, 2])))
     camera = Camera(K=arrays["K"], dist=np.zeros(5), width=size[0], height=size[1])
     camera.validate(f"{input_path}: 'K'")
     if config.confidence_gate and "confidence" not in arrays:
@@ -143,15 +154,19 @@ def refine_file(input_path: str, output_path: str, config: RefineConfig, devices
     result = jax.block_until_ready(compiled(*args))
     refine_s = time.perf_counter() - t0
     result = jax.tree.map(lambda a: a[: len(q_init)], result)  # without the padding
+    q, valid = np.asarray(result.q, np.float64), np.asarray(result.valid, bool)
+    t, box_fitted = box_fallback(q, np.asarray(result.t), valid, arrays["points3d"], arrays["points2d"], camera,
+                                 LandmarksConfig().margin, config.box_fallback_iou)
     out = {
-        "q": np.asarray(result.q, np.float64),
-        "t": np.asarray(result.t, np.float64),
+        "q": q,
+        "t": t,
         "q_init": np.asarray(q_init, np.float64),
         "t_init": np.asarray(t_init, np.float64),
         "inliers": np.asarray(result.inliers, bool),
-        "valid": np.asarray(result.valid, bool),
+        "valid": valid,
         "lm_converged": np.asarray(result.lm_converged, bool),
         "pose_std": np.asarray(result.pose_std, np.float64),
+        "box_fitted": box_fitted,
     }
     atomic_write(output_path, lambda p: np.savez(p, **out))
     print(

@@ -7,7 +7,7 @@ import pytest
 from jaxpose.data.tango import TANGO_LANDMARKS
 from jaxpose.geometry import Camera, project
 from jaxpose.landmarks import landmark_boxes
-from jaxpose.pose.box_fit import fit_translation_to_box
+from jaxpose.pose.box_fit import box_fallback, fit_translation_to_box
 
 CAMERA = Camera.speed().scaled(0.5)  # the quick set's 960 x 600 camera
 MARGIN = 0.1
@@ -82,15 +82,13 @@ def test_no_nan_leaves_for_a_degenerate_box():
     (0.0, False, 2.5, False),  # the setting off
 ])
 def test_the_fallback_takes_only_invalid_poses_whose_box_disagrees(iou_below, valid, depth_factor, fitted):
-    from experiments.cv_fold import box_fallback
-    from jaxpose.config import Config
-    from jaxpose.pose.config import RefineConfig
-
-    cfg = Config(pose=RefineConfig(box_fallback_iou=iou_below))
     q, t = _poses(4, seed=6)
     X = jnp.broadcast_to(jnp.asarray(TANGO_LANDMARKS), (4,) + TANGO_LANDMARKS.shape)
-    uv = np.asarray(project(jnp.asarray(q), jnp.asarray(t), X, CAMERA))  # the landmarks where they are
+    uv = np.array(project(jnp.asarray(q), jnp.asarray(t), X, CAMERA))  # the landmarks where they are
     far = t * depth_factor
-    t_out, used = box_fallback(cfg, CAMERA, TANGO_LANDMARKS, q, far, np.full(4, valid), uv)
+    # A point left out (NaN) that is no extreme of its image's box moves none of its sides.
+    inner = (uv[0] > uv[0].min(0)) & (uv[0] < uv[0].max(0))
+    uv[0, np.flatnonzero(inner.all(1))[0]] = np.nan
+    t_out, used = box_fallback(q, far, np.full(4, valid), TANGO_LANDMARKS, uv, CAMERA, MARGIN, iou_below)
     assert (used == fitted).all()
     np.testing.assert_allclose(t_out, t if fitted else far, atol=1e-6 * np.abs(t).max())

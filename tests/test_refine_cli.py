@@ -31,9 +31,10 @@ def test_round_trip(corr, tmp_path, capsys):
     with np.load(out) as res:
         assert {k: res[k].shape for k in res.files} == {
             "q": (8, 4), "t": (8, 3), "q_init": (8, 4), "t_init": (8, 3), "inliers": (8, 11),
-            "valid": (8,), "lm_converged": (8,), "pose_std": (8, 6),
+            "valid": (8,), "lm_converged": (8,), "pose_std": (8, 6), "box_fitted": (8,),
         }
-        assert all(res[k].dtype == bool for k in ("inliers", "valid", "lm_converged"))
+        assert all(res[k].dtype == bool for k in ("inliers", "valid", "lm_converged", "box_fitted"))
+        assert not res["box_fitted"].any()  # pose.box_fallback_iou is off by default
         assert res["valid"].all() and res["lm_converged"].all()
         rot = 2 * np.arccos(np.clip(np.abs(np.sum(res["q"] * fold["q_gt"], 1)), 0, 1))
         assert np.degrees(rot).max() < 3.0
@@ -61,6 +62,21 @@ def test_round_trip(corr, tmp_path, capsys):
         np.testing.assert_allclose(res3["t"][0, 2], depth[0, 1], rtol=1e-12)
         np.testing.assert_array_equal(res3["t"][1:], t2[1:])
         assert not res3["valid"][0] and res3["valid"][1:].all()
+    # With the box fallback, that invalid pose's translation comes from its landmarks' box:
+    # back near the truth; the valid poses keep theirs.
+    path4 = tmp_path / "with_size.npz"
+    with np.load(path3) as d:
+        np.savez(path4, **dict(d), image_size=np.array([1920, 1200]))
+    assert refine.main(["--input", str(path4), "--output", str(tmp_path / "p4.npz"), "--config", str(config),
+                        "--set", "t_max=6", "--set", "pose.delta0=4", "--set", "pose.box_fallback_iou=0.8"]) == 0
+    with np.load(tmp_path / "p4.npz") as res4:
+        np.testing.assert_array_equal(res4["box_fitted"], np.arange(8) == 0)
+        assert np.linalg.norm(res4["t"][0] - fold["t_gt"][0]) < 0.03 * np.linalg.norm(fold["t_gt"][0])
+        np.testing.assert_array_equal(res4["t"][1:], t2[1:])
+        assert not res4["valid"][0]
+    assert refine.main(["--input", str(path3), "--output", str(tmp_path / "p5.npz"),
+                        "--set", "pose.box_fallback_iou=0.8"]) == 2
+    assert "pose.box_fallback_iou needs the 'image_size' array" in capsys.readouterr().err
 
 
 def _bad(path, tmp_path, **changes):
@@ -89,6 +105,8 @@ def _bad(path, tmp_path, **changes):
         ({"depth_range": np.ones((8, 3))}, "depth_range"),
         ({"depth_range": np.tile([2.0, 1.0], (8, 1))}, "depth_range"),
         ({"depth_range": np.tile([np.nan, 1.0], (8, 1))}, "depth_range' rows [0, 1, 2, 3, 4]"),
+        ({"image_size": np.array([1920.5, 1200])}, "image_size"),
+        ({"image_size": np.array([1920, 1200, 3])}, "image_size"),
     ],
 )
 def test_bad_input_names_the_array(corr, tmp_path, capsys, changes, named):

@@ -1,5 +1,6 @@
-"""Camera, rotations and projection in the SPEED convention."""
+"""Camera, rotations and projection in the SPEED convention; box overlap."""
 
+from jaxpose.geometry.boxes import box_iou
 from jaxpose.geometry.camera import Camera
 from jaxpose.geometry.projection import (
     camera_to_pixels,
@@ -26,6 +27,7 @@ from jaxpose.geometry.rotations import (
 
 __all__ = [
     "Camera",
+    "box_iou",
     "camera_to_pixels",
     "depth",
     "distort",

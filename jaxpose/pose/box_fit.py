@@ -13,9 +13,10 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from jaxpose.geometry import Camera, project
+from jaxpose.geometry import Camera, box_iou, project
 from jaxpose.landmarks import landmark_boxes
 
 # Gauss-Newton steps and their damping (relative to the Gauss-Newton matrix's diagonal):
@@ -76,3 +77,31 @@ def fit_translation_to_box(
     (fewer than three free sides, or the pose behind the camera): t is returned unchanged."""
     return jax.vmap(_fit_one, in_axes=(0, 0, None, 0, None, None))(q, t, points3d, boxes, camera, margin)
 
+
+
+def box_fallback(
+    q: Float[np.ndarray, "b 4"],
+    t: Float[np.ndarray, "b 3"],
+    valid: Bool[np.ndarray, "b"],
+    points3d: Float[np.ndarray, "n 3"],
+    uv: Float[np.ndarray, "b n 2"],
+    camera: Camera,
+    margin: float,
+    iou_below: float,
+) -> tuple[Float[np.ndarray, "b 3"], Bool[np.ndarray, "b"]]:
+    """(t, fitted): ``pose.box_fallback_iou``. Where a pose is not ``valid`` and its projected
+    model box has an IoU below ``iou_below`` with the box of the predicted landmarks ``uv``
+    (NaN points left out; both boxes grown by ``margin``), the translation fitted to that box
+    at the pose's rotation; elsewhere ``t``. ``iou_below`` 0: nothing changes."""
+    t = np.asarray(t, np.float64)
+    if not iou_below:
+        return t, np.zeros(len(t), bool)
+    uv = jnp.asarray(uv)
+    # A NaN point takes its image's mean point, which moves neither side of the box.
+    uv = jnp.where(jnp.isfinite(uv), uv, jnp.nanmean(uv, axis=1, keepdims=True))
+    target = landmark_boxes(uv, camera, margin)
+    X = jnp.broadcast_to(jnp.asarray(points3d), (len(q),) + np.shape(points3d))
+    own = landmark_boxes(project(jnp.asarray(q), jnp.asarray(t), X, camera), camera, margin)
+    fitted_t, fitted = fit_translation_to_box(jnp.asarray(q), jnp.asarray(t), jnp.asarray(points3d), target, camera, margin)
+    use = ~np.asarray(valid) & (np.asarray(box_iou(own, target)) < iou_below) & np.asarray(fitted)
+    return np.where(use[:, None], np.asarray(fitted_t), t), use
