@@ -218,7 +218,7 @@ pose:
   refine_from_inliers: true
   # A refined pose flagged invalid whose model box has IoU < 0.8 with the predicted landmarks'
   # box gets its translation fitted to that box (jaxpose.pose.box_fit; its rotation kept).
-  # Folds 1 / 2 from scratch (runs/s23_f1, runs/s23_f2, the same poses otherwise): 24 / 24
+  # Folds 1 / 2 from scratch (runs/s23_f1, runs/s23_f2, the same poses otherwise): 23 / 24
   # translations fitted, mean S after SA-LMPE 0.1666 -> 0.1628 / 0.1723 -> 0.1713, images
   # with S_T > 1 5 -> 2 / 3 -> 2; at IoU < 0.5: 0.1629 / 0.1723; every invalid pose: 0.1632 /
   # 0.1716. (docs/results.md: "2026-12-18 15:50")
