@@ -96,12 +96,18 @@ def box_fallback(
     t = np.asarray(t, np.float64)
     if not iou_below:
         return t, np.zeros(len(t), bool)
-    uv = jnp.asarray(uv)
+    fitted_t, fitted, iou = _fit_to_landmarks(jnp.asarray(q), jnp.asarray(t), jnp.asarray(points3d), jnp.asarray(uv),
+                                              camera, margin)
+    use = ~np.asarray(valid) & (np.asarray(iou) < iou_below) & np.asarray(fitted)
+    return np.where(use[:, None], np.asarray(fitted_t), t), use
+
+
+@jax.jit
+def _fit_to_landmarks(q, t, points3d, uv, camera: Camera, margin):
+    """(fitted t, fitted, IoU of each pose's model box with its landmarks' box)."""
     # A NaN point takes its image's mean point, which moves neither side of the box.
     uv = jnp.where(jnp.isfinite(uv), uv, jnp.nanmean(uv, axis=1, keepdims=True))
     target = landmark_boxes(uv, camera, margin)
-    X = jnp.broadcast_to(jnp.asarray(points3d), (len(q),) + np.shape(points3d))
-    own = landmark_boxes(project(jnp.asarray(q), jnp.asarray(t), X, camera), camera, margin)
-    fitted_t, fitted = fit_translation_to_box(jnp.asarray(q), jnp.asarray(t), jnp.asarray(points3d), target, camera, margin)
-    use = ~np.asarray(valid) & (np.asarray(box_iou(own, target)) < iou_below) & np.asarray(fitted)
-    return np.where(use[:, None], np.asarray(fitted_t), t), use
+    own = landmark_boxes(project(q, t, jnp.broadcast_to(points3d, (q.shape[0],) + points3d.shape), camera), camera, margin)
+    fitted_t, fitted = fit_translation_to_box(q, t, points3d, target, camera, margin)
+    return fitted_t, fitted, box_iou(own, target)
