@@ -100,8 +100,9 @@ def load_correspondences(path: str | Path) -> dict:
         raise JaxposeInputError(f"{path}: 'K' is not finite: {out['K'].tolist()}")
     if not np.all(np.isfinite(out["points3d"])):
         raise JaxposeInputError(f"{path}: 'points3d' has non-finite landmarks (they are shared by every image)")
-    if "image_size" in out and not (np.all(out["image_size"] >= 1) and np.all(out["image_size"] == np.round(out["image_size"]))):
-        raise JaxposeInputError(f"{path}: 'image_size' must be the frame's (width, height) in whole pixels, got {out['image_size'].tolist()}")
+    size = out.get("image_size")
+    if size is not None and not (np.all(size >= 1) and np.all(size == np.round(size))):
+        raise JaxposeInputError(f"{path}: 'image_size' must be the frame's (width, height) in whole pixels, got {size.tolist()}")
     if "depth_range" in out:
         # Checked here, before RANSAC runs: SA-LMPE takes no NaN row (ransac_pnp would read one
         # as "no prior"), so the file is rejected before anything is computed.

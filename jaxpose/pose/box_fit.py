@@ -6,7 +6,8 @@ along the line of sight to two or three times the true distance. The box of the 
 landmarks holds the satellite's extent and place even where they are mixed up, and at a
 given attitude the model's projected box fixes the translation. So the translation is
 chosen such that the box of the projected model (grown by the ground truth's margin) matches
-the target box on its sides that are inside the frame (the others are the frame's): damped Gauss-Newton on the side residuals, in (t_x / t_z, t_y / t_z, log t_z).
+the target box on its sides inside the frame (the others are the frame's): damped
+Gauss-Newton on the side residuals, in (t_x / t_z, t_y / t_z, log t_z).
 """
 
 from __future__ import annotations
@@ -78,7 +79,6 @@ def fit_translation_to_box(
     return jax.vmap(_fit_one, in_axes=(0, 0, None, 0, None, None))(q, t, points3d, boxes, camera, margin)
 
 
-
 def box_fallback(
     q: Float[np.ndarray, "b 4"],
     t: Float[np.ndarray, "b 3"],
@@ -108,6 +108,7 @@ def _fit_to_landmarks(q, t, points3d, uv, camera: Camera, margin):
     # A NaN point takes its image's mean point, which moves neither side of the box.
     uv = jnp.where(jnp.isfinite(uv), uv, jnp.nanmean(uv, axis=1, keepdims=True))
     target = landmark_boxes(uv, camera, margin)
-    own = landmark_boxes(project(q, t, jnp.broadcast_to(points3d, (q.shape[0],) + points3d.shape), camera), camera, margin)
+    X = jnp.broadcast_to(points3d, (q.shape[0],) + points3d.shape)
+    own = landmark_boxes(project(q, t, X, camera), camera, margin)
     fitted_t, fitted = fit_translation_to_box(q, t, points3d, target, camera, margin)
     return fitted_t, fitted, box_iou(own, target)

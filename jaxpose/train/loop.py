@@ -96,11 +96,13 @@ def precise_batch_stats(state: TrainState, batches: Iterable[Batch], augment: Au
 @functools.lru_cache(maxsize=16)
 def _batch_stats(augment: AugmentConfig, mesh) -> Callable:
     def stats(state: TrainState, batch: dict, key: jax.Array, step: jax.Array):
-        images = colour_jitter(jax.random.fold_in(key, step), to_input(batch["image"]), augment.brightness, augment.contrast)
+        key_step = jax.random.fold_in(key, step)
+        images = colour_jitter(key_step, to_input(batch["image"]), augment.brightness, augment.contrast)
         # From zero running statistics flax's update, momentum x running + (1 - momentum) x
         # batch, leaves (1 - momentum) x the batch's own statistics.
         zeros = jax.tree.map(jnp.zeros_like, state.batch_stats)
-        _, updates = state.apply_fn({"params": state.params, "batch_stats": zeros}, images, train=True, mutable=["batch_stats"])
+        variables = {"params": state.params, "batch_stats": zeros}
+        _, updates = state.apply_fn(variables, images, train=True, mutable=["batch_stats"])
         return jax.tree.map(lambda s: s / (1 - BN_MOMENTUM), updates["batch_stats"])
 
     repl = replicated(mesh)
@@ -129,7 +131,8 @@ def _with_precise_batch_stats(
     logger.info("%s: BN statistics from %d training batches of %d (precise BN), %.1f s",
                 task.name, n_batches, cfg.batch_size, time.perf_counter() - t0)
     if is_writer():
-        blob = serialization.msgpack_serialize({"meta": meta, "batch_stats": serialization.to_state_dict(to_local(stats))})
+        tree = {"meta": meta, "batch_stats": serialization.to_state_dict(to_local(stats))}
+        blob = serialization.msgpack_serialize(tree)
         atomic_write(path, lambda p: p.write_bytes(blob))
     return state.replace(batch_stats=stats)
 
