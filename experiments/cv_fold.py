@@ -349,6 +349,9 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, m
         "outliers_per_image": outliers_per_image(init["points2d"], ref["inliers"], valid),
         # Invalid poses are scored as they are (the challenge scores every image): counted here.
         "invalid_poses": int((~ref["valid"][valid]).sum()),
+        # Of those, the ones whose translation pose.box_fallback_iou fitted to the landmarks' box
+        # (0 in runs from before it).
+        "box_fitted": int(ref["box_fitted"][valid].sum()) if "box_fitted" in ref else 0,
         "lm_converged_rate": float(ref["lm_converged"][valid].mean()),
         "init_valid_rate": float(init["valid"][valid].mean()),
     }
@@ -409,7 +412,9 @@ def write_report(run_dir: Path, metrics: dict, title: str) -> None:
             f"# {title}",
             f"{metrics['n_images']} held-out images ({metrics.get('skipped_images', 0)} unreadable, skipped); "
             f"{metrics['invalid_poses']} refined poses are flagged invalid (pose.valid_* settings) and scored as "
-            "they are: like the challenge, every image counts in the mean.",
+            "they are: like the challenge, every image counts in the mean"
+            + (f"; {metrics['box_fitted']} of them have their translation fitted to the landmarks' box "
+               "(pose.box_fallback_iou)." if metrics.get("box_fitted") else "."),
             tables.table1(metrics),
             tables.box_line(metrics),
             tables.landmark_line(metrics),
@@ -514,6 +519,7 @@ def run_all(cfg: Config, run_dir: Path, progress: bool = True, together: bool = 
            if all("boxes_switched" in m for m in per_fold) else {}),
         "outliers_per_image": float((n * [m["outliers_per_image"] for m in per_fold]).sum() / n.sum()),
         "invalid_poses": int(sum(m["invalid_poses"] for m in per_fold)),
+        "box_fitted": int(sum(m.get("box_fitted", 0) for m in per_fold)),
         "timings_s": {k: float(sum(m["timings_s"][k] for m in per_fold)) for k in per_fold[0]["timings_s"]},
     }
     if distributed.is_writer():

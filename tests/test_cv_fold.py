@@ -140,6 +140,7 @@ def test_refined_poses_score_against_the_labels(killed_then_resumed):
     # own cases are tests/test_pose_box_fit.py's.)
     assert fitted.dtype == bool and not (fitted & ref["valid"]).any()
     assert json.loads((tmp / "run" / "stages.json").read_text())["refine"]["summary"]["box_fitted"] == int(fitted.sum())
+    assert m["box_fitted"] == int(fitted[valid].sum())
 
 
 @pytest.mark.parametrize("windows, checked", [("[]", None), ("[[96, 64]]", [0, 2])])
