@@ -295,21 +295,28 @@ def stage_init(cfg, ds, points, run_dir: Path) -> dict:
     return {"valid_rate": float(init.valid.mean())}
 
 
+def refined_poses(cfg: Config, camera, points: np.ndarray, init: PnPInit, conf: np.ndarray, depth: np.ndarray,
+                  uv: np.ndarray) -> dict[str, np.ndarray]:
+    """SA-LMPE's result as arrays, and ``box_fitted``: SA-LMPE on the landmarks RANSAC chose
+    (one candidate each; pose.refine_from_inliers: its consensus set) with their confidences
+    ``conf``, from its pose, within the depths ``depth`` the boxes allow; then the invalid
+    poses whose translation pose.box_fallback_iou takes from the box of the landmarks ``uv``
+    (the decoder's point per landmark, (B, N, 2))."""
+    corr = Correspondences.create(init.refinement_points(cfg.pose), points, camera, init.q, init.t, conf, depth)
+    out = {k: np.asarray(v) for k, v in salmpe(corr, config=cfg.pose)._asdict().items()}
+    out["t"], out["box_fitted"] = box_fallback(out["q"], out["t"], out["valid"], points, uv, camera,
+                                               cfg.landmarks.margin, cfg.pose.box_fallback_iou)
+    return out
+
+
 def stage_refine(cfg, ds, points, run_dir: Path) -> dict:
-    # The landmarks RANSAC chose (one candidate each; pose.refine_from_inliers: its consensus
-    # set), from their initial pose, within the depths the detector's box allows.
     with np.load(run_dir / "init.npz") as f:
         init, conf, depth = PnPInit(**{k: f[k] for k in PnPInit._fields}), f["confidence"], f["depth_range"]
-    corr = Correspondences.create(init.refinement_points(cfg.pose), points, ds.camera, init.q, init.t, conf, depth)
-    t_start = time.perf_counter()
-    res = jax.block_until_ready(salmpe(corr, config=cfg.pose))
-    seconds = time.perf_counter() - t_start
-    out = {k: np.asarray(v) for k, v in res._asdict().items()}
     with np.load(run_dir / "landmarks_pred.npz") as f:
         uv = f["uv"]
-    # box_fitted: the invalid poses whose translation pose.box_fallback_iou took from the landmarks' box.
-    out["t"], out["box_fitted"] = box_fallback(out["q"], out["t"], out["valid"], points, uv, ds.camera,
-                                               cfg.landmarks.margin, cfg.pose.box_fallback_iou)
+    t_start = time.perf_counter()
+    out = refined_poses(cfg, ds.camera, points, init, conf, depth, uv)
+    seconds = time.perf_counter() - t_start
     atomic_write(run_dir / "refined.npz", lambda p: np.savez(p, **out))
     return {"seconds_with_compile": seconds, "valid_rate": float(out["valid"].mean()),
             "lm_converged_rate": float(out["lm_converged"].mean()), "box_fitted": int(out["box_fitted"].sum())}

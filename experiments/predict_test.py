@@ -30,8 +30,6 @@ from jaxpose.errors import JaxposeInputError
 from jaxpose.io import atomic_write_json
 from jaxpose.landmarks import read_landmarks
 from jaxpose.metrics import write_submission
-from jaxpose.pose import Correspondences, salmpe
-from jaxpose.pose.box_fit import box_fallback
 from jaxpose.train.ensemble import stack_variables
 from jaxpose.train.loop import train
 from jaxpose.train.tasks import (
@@ -89,14 +87,10 @@ def predict_split(cfg: Config, ds, points, det_vars, lm_vars, progress: bool = T
     uv, conf, ok = predict_landmarks(ds, points, cfg, dataclasses.replace(blank, boxes=boxes), lm_vars, idx, boxes, True,
                                      candidates=cfg.heatmaps.points_per_landmark > 1, progress=progress)
     # As in the cv_fold run: RANSAC on the candidates within the boxes' depth range, then
-    # SA-LMPE on the points RANSAC chose, within the same range.
+    # SA-LMPE on the points RANSAC chose, within the same range, and the box fallback.
     init, chosen_conf, depth = cv_fold.initial_poses(cfg, ds.camera, points, uv, conf, boxes)
-    corr = Correspondences.create(init.refinement_points(cfg.pose), points, ds.camera, init.q, init.t, chosen_conf, depth)
-    res = salmpe(corr, config=cfg.pose)
-    q, valid = np.asarray(res.q), np.asarray(res.valid)
-    t, _ = box_fallback(q, np.asarray(res.t), valid, points, uv[:, :, 0] if uv.ndim == 4 else uv, ds.camera,
-                        cfg.landmarks.margin, cfg.pose.box_fallback_iou)
-    return {"q": q, "t": t, "readable": ok & box_ok, "valid": valid}
+    out = cv_fold.refined_poses(cfg, ds.camera, points, init, chosen_conf, depth, uv[:, :, 0] if uv.ndim == 4 else uv)
+    return {"q": out["q"], "t": out["t"], "readable": ok & box_ok, "valid": out["valid"]}
 
 
 def run(run_dir: Path, out: Path, progress: bool = True) -> dict:
