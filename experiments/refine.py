@@ -9,12 +9,12 @@ depth_range (B, 2): the (min, max) depth t_z in metres each image's box allows
 RANSAC's hypotheses and SA-LMPE's poses (a pose beyond it is moved onto the nearer bound
 along its ray, valid False), optional image_size (2,): the frame's (width, height) in
 pixels, needed by ``pose.box_fallback_iou`` (the invalid poses' translations fitted to the
-box of their points2d, grown by the ground truth's default margin). Output npz:
+box of their points2d, grown by the config's ``landmarks.margin``, the ground truth's). Output npz:
 q, t, q_init, t_init, inliers, valid (the pose is usable: jaxpose.pose.validity, the
 ``pose.valid_*`` settings), lm_converged (the final round's LM met its tolerance), pose_std,
 box_fitted (the translations the box fallback replaced).
 An image whose landmarks are degenerate keeps its initial pose, with valid False. The config file's ``pose:`` section and
-``--set pose.key=value`` (or ``--set key=value``) set RefineConfig. The last stdout line is
+``--set pose.key=value`` (or ``--set key=value``) set RefineConfig; its ``landmarks.margin`` is the box fallback's. The last stdout line is
 the JSON of the timings in seconds: init_s, compile_s, refine_s (without compilation).
 ``--devices N`` splits the batch over N local devices (on a CPU, N host devices are made
 unless XLA_FLAGS already sets their count); the poses are the one-device ones.
@@ -32,7 +32,7 @@ import jax
 import numpy as np
 
 from experiments.cli import parse_args, run_and_report
-from jaxpose.config import LandmarksConfig, load_config
+from jaxpose.config import Config, LandmarksConfig, load_config
 from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry import Camera
 from jaxpose.io import atomic_write
@@ -48,11 +48,11 @@ REQUIRED = ("points2d", "points3d", "K")
 OPTIONAL = ("confidence", "q_init", "t_init", "depth_range", "image_size")
 
 
-def load_refine_config(path: str | None, overrides: list[str]) -> RefineConfig:
-    """The ``pose`` section of the config at ``path`` with the ``--set`` overrides applied;
-    a bare ``key=value`` means ``pose.key=value``."""
+def load_refine_config(path: str | None, overrides: list[str]) -> Config:
+    """The config at ``path`` with the ``--set`` overrides applied; a bare ``key=value`` means
+    ``pose.key=value``."""
     overrides = [o if "." in o.partition("=")[0] else f"pose.{o}" for o in overrides]
-    return load_config(path, overrides).pose
+    return load_config(path, overrides)
 
 
 def _array(data, key: str, ndim: int, last: tuple[int, ...]) -> np.ndarray:
@@ -115,7 +115,9 @@ def load_correspondences(path: str | Path) -> dict:
     return out
 
 
-def refine_file(input_path: str, output_path: str, config: RefineConfig, devices: int = 1) -> dict:
+def refine_file(input_path: str, output_path: str, config: RefineConfig, devices: int = 1,
+                margin: float = LandmarksConfig().margin) -> dict:
+    """``margin``: the box fallback's growth of the points2d's box (``landmarks.margin``)."""
     jax.config.update("jax_enable_x64", True)  # before any array; float32 stays available as pose.dtype
     mesh = refine_mesh(devices) if devices > 1 else None
     arrays = load_correspondences(input_path)
@@ -157,7 +159,7 @@ def refine_file(input_path: str, output_path: str, config: RefineConfig, devices
     result = jax.tree.map(lambda a: a[: len(q_init)], result)  # without the padding
     q, valid = np.asarray(result.q, np.float64), np.asarray(result.valid, bool)
     t, box_fitted = box_fallback(q, np.asarray(result.t), valid, arrays["points3d"], arrays["points2d"], camera,
-                                 LandmarksConfig().margin, config.box_fallback_iou)
+                                 margin, config.box_fallback_iou)
     out = {
         "q": q,
         "t": t,
@@ -183,14 +185,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.refine", description=__doc__.split("\n")[0])
     parser.add_argument("--input", required=True, help="correspondence npz")
     parser.add_argument("--output", required=True, help="pose npz to write")
-    parser.add_argument("--config", default=None, help="YAML file; its 'pose:' section is read")
+    parser.add_argument("--config", default=None, help="YAML file; its 'pose:' section and landmarks.margin are read")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="pose setting override")
     parser.add_argument("--devices", type=int, default=1, help="local devices to split the batch over")
     args = parse_args(parser, argv)
     host_device_flag(args.devices)
-    return run_and_report(
-        lambda: refine_file(args.input, args.output, load_refine_config(args.config, args.set), args.devices)
-    )
+    def job() -> dict:
+        cfg = load_refine_config(args.config, args.set)
+        return refine_file(args.input, args.output, cfg.pose, args.devices, margin=cfg.landmarks.margin)
+
+    return run_and_report(job)
 
 
 if __name__ == "__main__":

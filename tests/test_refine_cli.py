@@ -8,6 +8,8 @@ import pytest
 
 from experiments import bench_refine, refine
 from experiments.bench_refine import make_fold
+from jaxpose.geometry import Camera
+from jaxpose.pose.box_fit import box_fallback
 
 
 @pytest.fixture(scope="module")
@@ -62,6 +64,7 @@ def test_round_trip(corr, tmp_path, capsys):
         np.testing.assert_allclose(res3["t"][0, 2], depth[0, 1], rtol=1e-12)
         np.testing.assert_array_equal(res3["t"][1:], t2[1:])
         assert not res3["valid"][0] and res3["valid"][1:].all()
+        res3_t = res3["t"]
     # With the box fallback, that invalid pose's translation comes from its landmarks' box:
     # back near the truth; the valid poses keep theirs.
     path4 = tmp_path / "with_size.npz"
@@ -74,6 +77,18 @@ def test_round_trip(corr, tmp_path, capsys):
         assert np.linalg.norm(res4["t"][0] - fold["t_gt"][0]) < 0.03 * np.linalg.norm(fold["t_gt"][0])
         np.testing.assert_array_equal(res4["t"][1:], t2[1:])
         assert not res4["valid"][0]
+        q4, t4, valid4 = res4["q"], res4["t"], res4["valid"]
+    # The fallback grows the points' box by the config's landmarks.margin. It grows the model's
+    # box alike, so the fit hardly depends on it (~3e-8 relative here), but the fit is that margin's.
+    assert refine.main(["--input", str(path4), "--output", str(tmp_path / "p6.npz"), "--config", str(config),
+                        "--set", "t_max=6", "--set", "pose.delta0=4", "--set", "pose.box_fallback_iou=0.8",
+                        "--set", "landmarks.margin=0.3"]) == 0
+    with np.load(tmp_path / "p6.npz") as res6, np.load(path4) as d:
+        camera = Camera(K=d["K"], dist=np.zeros(5), width=1920, height=1200)
+        t_wide, fitted = box_fallback(q4, res3_t, valid4, d["points3d"], d["points2d"], camera, 0.3, 0.8)
+        np.testing.assert_array_equal(res6["box_fitted"], fitted)
+        np.testing.assert_allclose(res6["t"], t_wide, rtol=1e-12)
+        assert not np.allclose(res6["t"][0], t4[0], rtol=1e-12, atol=0)
     assert refine.main(["--input", str(path3), "--output", str(tmp_path / "p5.npz"),
                         "--set", "pose.box_fallback_iou=0.8"]) == 2
     assert "pose.box_fallback_iou needs the 'image_size' array" in capsys.readouterr().err
