@@ -79,6 +79,7 @@ def test_no_nan_leaves_for_a_degenerate_box():
     (0.8, False, 2.5, True),  # invalid and far: its box is a fraction of the landmarks' -> fitted
     (0.8, True, 2.5, False),  # valid: kept, however far
     (0.8, False, 1.02, False),  # invalid, but its box agrees with the landmarks' -> kept
+    (0.8, False, 0.5, False),  # invalid and too near: the fit would move it away -> kept
     (0.0, False, 2.5, False),  # the setting off
 ])
 def test_the_fallback_takes_only_invalid_poses_whose_box_disagrees(iou_below, valid, depth_factor, fitted):

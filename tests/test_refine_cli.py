@@ -52,16 +52,17 @@ def test_round_trip(corr, tmp_path, capsys):
     with np.load(tmp_path / "p2.npz") as res2:
         np.testing.assert_array_equal(res2["q_init"], q_init)
         t2 = res2["t"]
-    # A depth range that ends before image 0's pose moves that pose onto its bound, flagged.
+    # A depth range that starts beyond image 0's pose moves that pose onto its bound, away
+    # from the camera (as SA-LMPE's far poses on few points), flagged.
     depth = np.tile([0.0, np.inf], (8, 1))
-    depth[0, 1] = 0.8 * fold["t_gt"][0, 2]
+    depth[0, 0] = 1.5 * fold["t_gt"][0, 2]
     path3 = tmp_path / "with_range.npz"
     with np.load(path2) as d:
         np.savez(path3, **dict(d), depth_range=depth)
     assert refine.main(["--input", str(path3), "--output", str(tmp_path / "p3.npz"), "--config", str(config),
                         "--set", "t_max=6", "--set", "pose.delta0=4"]) == 0
     with np.load(tmp_path / "p3.npz") as res3:
-        np.testing.assert_allclose(res3["t"][0, 2], depth[0, 1], rtol=1e-12)
+        np.testing.assert_allclose(res3["t"][0, 2], depth[0, 0], rtol=1e-12)
         np.testing.assert_array_equal(res3["t"][1:], t2[1:])
         assert not res3["valid"][0] and res3["valid"][1:].all()
         res3_t = res3["t"]

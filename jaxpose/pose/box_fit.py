@@ -92,14 +92,23 @@ def box_fallback(
     """(t, fitted): ``pose.box_fallback_iou``. Where a pose is not ``valid`` and its projected
     model box has an IoU below ``iou_below`` with the box of the predicted landmarks ``uv``
     (NaN points left out; both boxes grown by ``margin``), the translation fitted to that box
-    at the pose's rotation; elsewhere ``t``. ``iou_below`` 0: nothing changes."""
+    at the pose's rotation if it is nearer the camera; elsewhere ``t``. ``iou_below`` 0:
+    nothing changes.
+
+    Nearer only: the failure the fit mends is a pose slid away along the line of sight, and
+    the landmarks' box errs the other way, too small where they collapse onto one part of
+    a close satellite, so a fit that moves a pose away mostly moves a right one wrong. On three
+    runs' held-out folds (docs/results.md, "2026-12-18 18:40") the fits that moved poses
+    away raised their summed S_T from 7.4 to 11.7; those that brought them nearer lowered it
+    from 18.9 to 15.1."""
     t = np.asarray(t, np.float64)
     if not iou_below:
         return t, np.zeros(len(t), bool)
     fitted_t, fitted, iou = _fit_to_landmarks(jnp.asarray(q), jnp.asarray(t), jnp.asarray(points3d), jnp.asarray(uv),
                                               camera, margin)
-    use = ~np.asarray(valid) & (np.asarray(iou) < iou_below) & np.asarray(fitted)
-    return np.where(use[:, None], np.asarray(fitted_t), t), use
+    fitted_t = np.asarray(fitted_t)
+    use = ~np.asarray(valid) & (np.asarray(iou) < iou_below) & np.asarray(fitted) & (fitted_t[:, 2] < t[:, 2])
+    return np.where(use[:, None], fitted_t, t), use
 
 
 @jax.jit
