@@ -217,9 +217,11 @@ pose:
   # (docs/results.md: "2026-12-16 17:50 — more data, longer training, SA-LMPE's start")
   refine_from_inliers: true
   # A refined pose flagged invalid whose model box has IoU < 0.8 with the predicted landmarks'
-  # box gets its translation fitted to that box (jaxpose.pose.box_fit; its rotation kept).
-  # Folds 1 / 2 from scratch (runs/s23_f1, runs/s23_f2, the same poses otherwise): 23 / 24
-  # translations fitted, mean S after SA-LMPE 0.1666 -> 0.1628 / 0.1723 -> 0.1713, images
-  # with S_T > 1 5 -> 2 / 3 -> 2; at IoU < 0.5: 0.1629 / 0.1723; every invalid pose: 0.1632 /
-  # 0.1716. (docs/results.md: "2026-12-18 15:50")
+  # box gets its translation fitted to that box where that brings it nearer (jaxpose.pose.box_fit;
+  # its rotation kept). Folds 1 / 2 from scratch (runs/s23_f1, runs/s23_f2, the same poses
+  # otherwise): 13 / 9 translations fitted, mean S after SA-LMPE 0.1666 -> 0.1629 / 0.1723 ->
+  # 0.1704, images with S_T > 1 5 -> 2 / 3 -> 2; fitting every selected pose, nearer or not:
+  # 0.1628 / 0.1713, and on two other trainings (runs/r14_f1, runs/r14_f2) 0.1605 -> 0.1659 /
+  # 0.1926 -> 0.1943 against 0.1614 / 0.1920 nearer only; at IoU < 0.5 (every selected pose):
+  # 0.1629 / 0.1723. (docs/results.md: "2026-12-18 15:50", "18:40")
   box_fallback_iou: 0.8
