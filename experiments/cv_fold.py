@@ -68,6 +68,7 @@ from jaxpose.pose import Correspondences, ransac_pnp, salmpe
 from jaxpose.pose.box_fit import box_fallback
 from jaxpose.pose.ransac import PnPInit
 from jaxpose.pose.depth_prior import box_depth_range
+from jaxpose.pose.sharded import pad_batch
 from jaxpose.report import figures, tables
 from jaxpose.stages import StageRunner
 from jaxpose.train.checkpoint import config_differences
@@ -295,6 +296,9 @@ def stage_init(cfg, ds, points, run_dir: Path) -> dict:
     return {"valid_rate": float(init.valid.mean())}
 
 
+REFINE_BATCH_MULTIPLE = 8
+
+
 def refined_poses(cfg: Config, camera, points: np.ndarray, init: PnPInit, conf: np.ndarray, depth: np.ndarray,
                   uv: np.ndarray) -> dict[str, np.ndarray]:
     """SA-LMPE's result as arrays, and ``box_fitted``: SA-LMPE on the landmarks RANSAC chose
@@ -303,7 +307,10 @@ def refined_poses(cfg: Config, camera, points: np.ndarray, init: PnPInit, conf: 
     poses whose translation pose.box_fallback_iou takes from the box of the landmarks ``uv``
     (the decoder's point per landmark, (B, N, 2))."""
     corr = Correspondences.create(init.refinement_points(cfg.pose), points, camera, init.q, init.t, conf, depth)
-    out = {k: np.asarray(v) for k, v in salmpe(corr, config=cfg.pose)._asdict().items()}
+    # Padded (copies of the last image; each image is refined as if alone): held-out folds a
+    # few unreadable images apart, and predict_test's split, then share one compilation.
+    padded = salmpe(pad_batch(corr, REFINE_BATCH_MULTIPLE), config=cfg.pose)
+    out = {k: np.asarray(v)[: corr.batch] for k, v in padded._asdict().items()}
     out["t"], out["box_fitted"] = box_fallback(out["q"], out["t"], out["valid"], points, uv, camera,
                                                cfg.landmarks.margin, cfg.pose.box_fallback_iou)
     return out
