@@ -14,8 +14,9 @@ q, t, q_init, t_init, inliers, valid (the pose is usable: jaxpose.pose.validity,
 ``pose.valid_*`` settings), lm_converged (the final round's LM met its tolerance), pose_std,
 box_fitted (the translations the box fallback replaced).
 An image whose landmarks are degenerate keeps its initial pose, with valid False. The config file's ``pose:`` section and
-``--set pose.key=value`` (or ``--set key=value``) set RefineConfig; its ``landmarks.margin`` is the box fallback's. The last stdout line is
-the JSON of the timings in seconds: init_s, compile_s, refine_s (without compilation).
+``--set pose.key=value`` (or ``--set key=value``) set RefineConfig; its ``landmarks.margin`` is the box
+fallback's. The last stdout line is the JSON of the timings in seconds: init_s, compile_s,
+refine_s (without compilation).
 ``--devices N`` splits the batch over N local devices (on a CPU, N host devices are made
 unless XLA_FLAGS already sets their count); the poses are the one-device ones.
 """
@@ -190,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--devices", type=int, default=1, help="local devices to split the batch over")
     args = parse_args(parser, argv)
     host_device_flag(args.devices)
+
     def job() -> dict:
         cfg = load_refine_config(args.config, args.set)
         return refine_file(args.input, args.output, cfg.pose, args.devices, margin=cfg.landmarks.margin)
