@@ -99,9 +99,9 @@ class RefineConfig:
     valid_max_rms_px: float = 10.0
     # Fallback for untrusted poses (not in the paper): a refined pose flagged invalid whose
     # projected model box (grown by landmarks.margin) has an IoU below this with the box of the
-    # predicted landmarks gets its translation fitted to that box, its rotation kept
-    # (jaxpose.pose.box_fit): on four points SA-LMPE can slide such a pose along the line of
-    # sight to two or three times the distance. 0: off. Applied after SA-LMPE by cv_fold's
+    # predicted landmarks gets its translation fitted to that box where that brings it nearer,
+    # its rotation kept (jaxpose.pose.box_fit): on four points SA-LMPE can slide such a pose
+    # along the line of sight to two or three times the distance. 0: off. Applied after SA-LMPE by cv_fold's
     # refine stage, predict_test and experiments.refine (given the frame's size); salmpe()
     # itself has no landmarks' box and frame, and ignores it.
     box_fallback_iou: float = 0.0
