@@ -7,7 +7,8 @@ landmarks holds the satellite's extent and place even where they are mixed up, a
 given attitude the model's projected box fixes the translation. So the translation is
 chosen such that the box of the projected model (grown by the ground truth's margin) matches
 the target box on its sides inside the frame (the others are the frame's): damped
-Gauss-Newton on the side residuals, in (t_x / t_z, t_y / t_z, log t_z).
+Gauss-Newton on the side residuals, in (t_x / t_z, t_y / t_z, log t_z). The fallback
+(``box_fallback``) takes a fit only where it brings the pose nearer.
 """
 
 from __future__ import annotations

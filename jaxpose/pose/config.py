@@ -101,9 +101,9 @@ class RefineConfig:
     # projected model box (grown by landmarks.margin) has an IoU below this with the box of the
     # predicted landmarks gets its translation fitted to that box where that brings it nearer,
     # its rotation kept (jaxpose.pose.box_fit): on four points SA-LMPE can slide such a pose
-    # along the line of sight to two or three times the distance. 0: off. Applied after SA-LMPE by cv_fold's
-    # refine stage, predict_test and experiments.refine (given the frame's size); salmpe()
-    # itself has no landmarks' box and frame, and ignores it.
+    # along the line of sight to two or three times the distance. 0: off. Applied after
+    # SA-LMPE by cv_fold's refine stage, predict_test and experiments.refine (given the
+    # frame's size); salmpe() itself has no landmarks' box and frame, and ignores it.
     box_fallback_iou: float = 0.0
 
     def __post_init__(self):
