@@ -24,8 +24,9 @@ from jaxpose.heatmaps import (
 )
 from jaxpose.landmarks import landmark_boxes
 from jaxpose.models import decode_boxes, detector_maps, init_variables
-from jaxpose.train.config import DetectorConfig, HeatmapConfig, ModelConfig, TrainConfig
+from jaxpose.train.config import DetectorConfig, HeatmapConfig, ModelConfig, SamplingConfig, TrainConfig
 from jaxpose.train.ensemble import stack_variables
+from jaxpose.train.sampling import sampling_weights
 from jaxpose.train.tasks import (
     choose_boxes,
     config_decoder,
@@ -417,3 +418,17 @@ def test_the_landmark_net_checks_the_detectors_box_candidates(tiny, capsys, pass
     never = choose_boxes(ds, TANGO_LANDMARKS, switch(1e9), truth, variables, idx, cands)
     np.testing.assert_array_equal(never[1], 0)
     np.testing.assert_allclose(never[0], cropped[0])
+
+
+def test_the_tasks_carry_their_sampling_weights_over_the_dataset(tiny):
+    cfg, ds, truth = tiny
+    assert landmark_task(ds, TANGO_LANDMARKS, cfg, truth).weights is None  # uniform: each image once an epoch
+    sampling = SamplingConfig(side_view_weight=2.0, small_box_weight=3.0, small_box_px=1e6)  # every box small
+    train = dataclasses.replace(cfg.train, sampling=sampling)
+    det = dataclasses.replace(cfg.detector, train=train)
+    lm = landmark_task(ds, TANGO_LANDMARKS, dataclasses.replace(cfg, train=train), truth).weights
+    dt = detector_task(ds, dataclasses.replace(cfg, detector=det), truth).weights
+    expected = sampling_weights(ds.q, ds.t, truth.boxes, sampling)
+    assert lm.shape == (len(ds),) and set(np.unique(lm)) <= {3.0, 6.0}
+    np.testing.assert_array_equal(lm, expected)
+    np.testing.assert_array_equal(dt, expected)

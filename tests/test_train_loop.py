@@ -279,3 +279,20 @@ def test_step_drops_inside_the_warm_up_all_apply_at_its_end():
     assert [float(s(i)) for i in (5, 10, 39)] == pytest.approx([5e-4, 1e-5, 1e-5])
     # Without a warm-up a cosine run starts at the full rate.
     assert float(lr_schedule(TrainConfig(epochs=4, lr=1e-3, lr_schedule="cosine"), 10)(0)) == pytest.approx(1e-3)
+
+
+def test_training_draws_its_images_by_the_tasks_sampling_weights(tiny, tmp_path):
+    cfg, ds, task, train_idx, _ = tiny
+    seen = []
+
+    def sample(i, rng):
+        seen.append(i)
+        return task.sample(i, rng)
+
+    weights = np.zeros(len(ds))
+    weights[train_idx[[2, 5]]] = [1.0, 3.0]  # over the dataset; the rest of the training images never drawn
+    run = dataclasses.replace(cfg.train, epochs=1, checkpoint_every=1000)
+    train(dataclasses.replace(task, sample=sample, weights=weights), run, train_idx, tmp_path,
+          config=config_to_dict(cfg), progress=False)
+    assert set(seen) <= {train_idx[2], train_idx[5]} and train_idx[5] in seen
+    assert len(seen) == (len(train_idx) // run.batch_size) * run.batch_size  # one epoch's worth of samples

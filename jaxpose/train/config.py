@@ -160,6 +160,37 @@ class AugmentConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class SamplingConfig:
+    """Training images drawn in proportion to a weight from their ground truth, with
+    replacement, the same number of samples per epoch as without: the views where the net errs
+    most are seen more often. ``side_view_weight`` for views within ``side_view_cos`` of
+    edge-on to the body axis ``view_axis`` (|cos(view, axis)| < side_view_cos), and
+    ``small_box_weight`` for ground-truth boxes whose larger side is under ``small_box_px``;
+    the two multiply. Both 1: each image once per epoch, in a shuffled order."""
+
+    side_view_weight: float = 1.0
+    side_view_cos: float = 0.3
+    view_axis: tuple[float, ...] = (0.0, 0.0, 1.0)  # body frame; Tango's: the solar panel's normal
+    small_box_weight: float = 1.0
+    small_box_px: float = 96.0
+
+    def __post_init__(self):
+        check_number("sampling.side_view_weight", self.side_view_weight, 0)
+        check_number("sampling.small_box_weight", self.small_box_weight, 0)
+        check_number("sampling.small_box_px", self.small_box_px, 0)
+        if not 0 < self.side_view_cos <= 1:
+            raise JaxposeInputError(f"sampling.side_view_cos must be in (0, 1], got {self.side_view_cos!r}")
+        axis = tuple(self.view_axis)
+        if len(axis) != 3 or not all(math.isfinite(a) for a in axis) or not any(axis):
+            raise JaxposeInputError(f"sampling.view_axis must be a non-zero 3-vector, got {list(axis)}")
+        object.__setattr__(self, "view_axis", tuple(float(a) for a in axis))
+
+    @property
+    def uniform(self) -> bool:
+        return self.side_view_weight == 1 and self.small_box_weight == 1
+
+
+@dataclasses.dataclass(frozen=True)
 class TrainConfig:
     seed: int = 0
     fold: int = 1  # held out, 1..data.n_folds
@@ -173,6 +204,7 @@ class TrainConfig:
     lr_schedule: Literal["step", "cosine"] = "step"
     warmup_epochs: float = 0.0
     augment: AugmentConfig = AugmentConfig()
+    sampling: SamplingConfig = SamplingConfig()
     checkpoint_every: int = 1000  # steps
     keep_checkpoints: int = 2
     workers: int = 4  # loader threads

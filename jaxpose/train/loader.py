@@ -1,8 +1,9 @@
 """Batches built in worker threads with prefetch (decoding and cv2 warps release the GIL).
 
 Batch ``step`` is a pure function of (seed, step): epoch e = step // steps_per_epoch visits
-the indices in the permutation drawn from (seed, e), and each sample's augmentation draws
-from (seed, step, index). So a resumed run sees exactly the batches an uninterrupted one
+the indices in the permutation drawn from (seed, e) (with sampling weights: as many indices
+drawn with replacement in proportion to them), and each sample's augmentation draws from
+(seed, step, index). So a resumed run sees exactly the batches an uninterrupted one
 would, and the data position is the step.
 """
 
@@ -54,6 +55,7 @@ class Loader:
         workers: int = 4,
         prefetch: int = 4,
         rows: slice | None = None,  # this host's rows of each global batch
+        weights: np.ndarray | None = None,  # per index of ``indices``: drawn in proportion to them
     ):
         if len(indices) < batch_size:
             raise JaxposeInputError(f"{len(indices)} training images are fewer than train.batch_size {batch_size}")
@@ -65,10 +67,21 @@ class Loader:
         self.prefetch = max(prefetch, 1)
         self.rows = rows or slice(0, batch_size)
         self.steps_per_epoch = len(self.indices) // batch_size  # the last partial batch is dropped
+        self.p = None
+        if weights is not None:
+            weights = np.asarray(weights, np.float64)
+            if weights.shape != self.indices.shape or not np.all(np.isfinite(weights)) or not np.all(weights >= 0) \
+                    or not weights.sum() > 0:
+                raise JaxposeInputError(
+                    f"sampling weights: expected {len(self.indices)} finite non-negative weights, not all zero, one per "
+                    f"training image; got shape {weights.shape}"
+                )
+            self.p = weights / weights.sum()
 
     def batch_indices(self, step: int) -> np.ndarray:
         epoch, b = divmod(step, self.steps_per_epoch)
-        order = np.random.default_rng([self.seed, epoch]).permutation(self.indices)
+        rng = np.random.default_rng([self.seed, epoch])
+        order = rng.permutation(self.indices) if self.p is None else rng.choice(self.indices, len(self.indices), p=self.p)
         return order[b * self.batch_size : (b + 1) * self.batch_size]
 
     def _load(self, step: int, i: int) -> dict | None:

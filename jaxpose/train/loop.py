@@ -169,6 +169,7 @@ def train(
     loader = Loader(
         task.sample, train_indices, cfg.batch_size, cfg.seed,
         workers=cfg.workers, prefetch=cfg.prefetch, rows=local_slice(cfg.batch_size),
+        weights=None if task.weights is None else task.weights[train_indices],
     )
     spe = loader.steps_per_epoch
     total = cfg.epochs * spe

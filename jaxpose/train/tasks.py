@@ -38,9 +38,10 @@ from jaxpose.heatmaps import (
 from jaxpose.landmarks import landmark_boxes, project_landmarks
 from jaxpose.models import DETECTOR_OUTPUTS, build_hrnet, decode_box_candidates, decode_boxes, detector_loss, detector_maps
 from jaxpose.config import Config
-from jaxpose.train.config import AugmentConfig, HeatmapConfig
+from jaxpose.train.config import AugmentConfig, HeatmapConfig, SamplingConfig
 from jaxpose.train.ensemble import ensemble_heatmaps
 from jaxpose.train.loader import SampleFn, evaluation_batches
+from jaxpose.train.sampling import sampling_weights
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,6 +70,8 @@ class Task:
     truth: Truth
     init: str = "official"  # kernel initialisation scheme (ModelConfig.init)
     input_height: int | None = None  # None: a square window
+    # Per dataset image, how often training draws it (train.sampling); None: each once per epoch.
+    weights: np.ndarray | None = None
 
     @property
     def window(self) -> tuple[int, int]:
@@ -157,7 +160,12 @@ def landmark_task(
         jitter = CropJitter(rotation_deg=rotation_deg) if rng is None else sample_jitter(rng, cfg.train.augment)
         return _crop_sample(ds, truth, i, boxes[i], (size, size), margin, jitter)
 
-    return landmark_training(cfg, len(points), sample, truth)
+    task = landmark_training(cfg, len(points), sample, truth)
+    return dataclasses.replace(task, weights=_weights(ds, truth, cfg.train.sampling))
+
+
+def _weights(ds: PoseDataset, truth: Truth, sampling: SamplingConfig) -> np.ndarray | None:
+    return None if sampling.uniform else sampling_weights(ds.q, ds.t, truth.boxes, sampling)
 
 
 def landmark_training(cfg: Config, n_landmarks: int, sample: SampleFn | None = None, truth: Truth | None = None) -> Task:
@@ -185,7 +193,7 @@ def detector_task(ds: PoseDataset, cfg: Config, truth: Truth, window: tuple[int,
         jitter = CropJitter() if rng is None else sample_jitter(rng, det.train.augment)
         return _crop_sample(ds, truth, i, full, window, 1.0, jitter)
 
-    task = detector_training(cfg, sample, truth)
+    task = dataclasses.replace(detector_training(cfg, sample, truth), weights=_weights(ds, truth, det.train.sampling))
     return task if window == det.window else dataclasses.replace(task, input_size=window[0], input_height=window[1])
 
 
