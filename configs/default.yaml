@@ -97,6 +97,12 @@ detector:
       box_shift_sigma: 0.05
       brightness: 0.2
       contrast: 0.2
+    sampling:  # uniform: each training image once an epoch (train.sampling in the README)
+      side_view_weight: 1.0
+      side_view_cos: 0.3
+      view_axis: [0.0, 0.0, 1.0]
+      small_box_weight: 1.0
+      small_box_px: 96.0
     checkpoint_every: 1000
     keep_checkpoints: 2
     workers: 4
@@ -136,6 +142,12 @@ train:
     box_shift_sigma: 0.05
     brightness: 0.2
     contrast: 0.2
+  sampling:  # uniform: each training image once an epoch (train.sampling in the README)
+    side_view_weight: 1.0
+    side_view_cos: 0.3
+    view_axis: [0.0, 0.0, 1.0]
+    small_box_weight: 1.0
+    small_box_px: 96.0
   checkpoint_every: 1000
   keep_checkpoints: 2
   workers: 4
