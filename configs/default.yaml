@@ -47,6 +47,7 @@ heatmaps:
   radius: 6
   dark_blur_sigma: 2.0
   coord_weight: 0.0
+  landmark_weights: []  # per landmark, in the landmarks file's order; empty: all 1
   recrop: 0
   first_margin: null
   recrop_margin: null

@@ -16,6 +16,7 @@ from jaxpose.heatmaps import (
     coordinate_l1,
     decode_to_image,
     gaussian_heatmaps,
+    heatmap_loss,
     heatmap_mse,
     input_to_heatmap,
     soft_argmax,
@@ -92,6 +93,31 @@ def test_coordinate_weight_adds_the_l1_of_the_decoded_points(tiny):
     extra = coordinate_l1(soft_argmax(out, radius=cfg.heatmaps.radius), centres, batch["weight"])
     assert float(mixed - plain) == pytest.approx(0.5 * float(extra), rel=1e-9)
     assert float(extra) > 0
+
+
+@pytest.mark.parametrize("loss", ["mse", "softmax_kl"])
+def test_landmark_weights_weigh_each_landmarks_term_of_the_loss(tiny, loss):
+    cfg, ds, truth = tiny
+    rng = np.random.default_rng(3)
+    out = jnp.asarray(rng.uniform(0, 1, (2, 16, 16, len(TANGO_LANDMARKS))))
+    batch = _window_batch(rng)
+    w = np.linspace(0.5, 3.0, len(TANGO_LANDMARKS))
+    weighted = landmark_task(ds, TANGO_LANDMARKS, _with_heatmaps(cfg, loss=loss, landmark_weights=tuple(w)), truth)
+    target = gaussian_heatmaps(input_to_heatmap(batch["uv"], 4.0), 16, 16, cfg.heatmaps.sigma)
+    expected = heatmap_loss(loss, out, target, batch["weight"] * jnp.asarray(w))
+    assert float(weighted.loss(out, batch)) == pytest.approx(float(expected), rel=1e-12)
+    plain = landmark_task(ds, TANGO_LANDMARKS, _with_heatmaps(cfg, loss=loss), truth).loss(out, batch)
+    assert float(weighted.loss(out, batch)) != pytest.approx(float(plain), rel=1e-6)
+
+
+def test_landmark_weights_are_one_per_landmark_and_positive(tiny):
+    cfg, ds, truth = tiny
+    with pytest.raises(JaxposeInputError, match="3 weights for 11 landmarks"):
+        landmark_task(ds, TANGO_LANDMARKS, _with_heatmaps(cfg, landmark_weights=(1.0, 2.0, 3.0)), truth)
+    for bad in ("[1, 0, 1]", "[1, -2]", "[.nan]"):
+        with pytest.raises(JaxposeInputError, match="landmark_weights"):
+            load_config(None, [f"heatmaps.landmark_weights={bad}"])
+    assert load_config(None, ["heatmaps.landmark_weights=[1, 2]"]).heatmaps.landmark_weights == (1.0, 2.0)
 
 
 def test_softmax_kl_loss_and_its_coordinate_term_read_the_softmax_maps(tiny):

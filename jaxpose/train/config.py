@@ -71,6 +71,10 @@ class HeatmapConfig:
     # pixels) between the decoder's coordinates and the target, over the visible landmarks.
     # It needs a differentiable decoder (soft_argmax or soft_argmax_window); 0 is the paper.
     coord_weight: float = 0.0
+    # Each landmark's weight in the heatmap loss, one per landmark in the order of the
+    # landmarks file (empty: all 1). Tango's 180-degree turn about the panel normal maps the
+    # body's corners onto each other; only the antennas tell it apart.
+    landmark_weights: tuple[float, ...] = ()
     # Extra prediction passes, each on crops around the box of the previous pass's landmarks
     # (the box rule of the ground truth), so detector errors in centre and size are corrected
     # by the landmark net itself. 0 is the paper (one pass on the detector's boxes).
@@ -107,7 +111,7 @@ class HeatmapConfig:
         check_count("heatmaps.radius", self.radius, 1)
         check_count("heatmaps.recrop", self.recrop, 0)
         check_count("heatmaps.candidates", self.candidates, 1)
-        for key in ("first_margin", "chain_rotation_deg"):  # lists from Python, not the config loader
+        for key in ("first_margin", "chain_rotation_deg", "landmark_weights"):  # lists from Python, not the config loader
             if isinstance(getattr(self, key), list):
                 object.__setattr__(self, key, tuple(getattr(self, key)))
         if self.first_margin == ():
@@ -117,6 +121,8 @@ class HeatmapConfig:
                 f"heatmaps.chain_rotation_deg {list(self.chain_rotation_deg)}: one turn per chain of "
                 f"heatmaps.first_margin {list(self.chain_margins)} (or none)"
             )
+        if not all(isinstance(w, (int, float)) and math.isfinite(w) and w > 0 for w in self.landmark_weights):
+            raise JaxposeInputError(f"heatmaps.landmark_weights must be positive numbers, got {list(self.landmark_weights)}")
         if not all(math.isfinite(r) for r in self.chain_rotation_deg):
             raise JaxposeInputError(f"heatmaps.chain_rotation_deg must be finite, got {list(self.chain_rotation_deg)}")
         for key in ("margin", "first_margin", "recrop_margin"):

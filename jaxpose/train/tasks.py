@@ -119,6 +119,8 @@ class LandmarkLoss:
         centres = input_to_heatmap(batch["uv"], self.input_size / out.shape[2])
         target = gaussian_heatmaps(centres, out.shape[1], out.shape[2], hm.sigma).astype(out.dtype)
         weight = batch["weight"] * batch["valid"][:, None]
+        if hm.landmark_weights:
+            weight = weight * jnp.asarray(hm.landmark_weights, weight.dtype)
         value = heatmap_loss(hm.loss, out, target, weight)
         if hm.coord_weight:
             uv = config_decoder(hm)(output_maps(out, hm.loss, hm.sigma))
@@ -176,6 +178,10 @@ def landmark_training(cfg: Config, n_landmarks: int, sample: SampleFn | None = N
         raise JaxposeInputError(
             f"heatmaps.coord_weight = {hm.coord_weight} needs a differentiable heatmaps.decoder "
             f"({', '.join(DIFFERENTIABLE_DECODERS)}), not {hm.decoder!r}"
+        )
+    if hm.landmark_weights and len(hm.landmark_weights) != n_landmarks:
+        raise JaxposeInputError(
+            f"heatmaps.landmark_weights gives {len(hm.landmark_weights)} weights for {n_landmarks} landmarks"
         )
     model = build_hrnet(cfg.model, n_landmarks)
     loss = LandmarkLoss(hm.input_size, hm)
