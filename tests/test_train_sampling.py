@@ -44,11 +44,12 @@ def test_weighted_loader_draws_in_proportion_and_repeats_its_batches():
     np.testing.assert_array_equal(again.batch_indices(1234), loader.batch_indices(1234))  # a resume sees the same
 
 
-@pytest.mark.parametrize("weights", [np.ones(3), np.array([1.0, -1.0, 1.0, 1.0]), np.zeros(4),
-                                     np.array([1.0, np.nan, 1.0, 1.0])])
-def test_bad_sampling_weights_are_refused(weights):
-    with pytest.raises(JaxposeInputError, match="sampling weights"):
-        Loader(lambda i, rng: {}, np.arange(4), 2, seed=0, weights=weights)
+@pytest.mark.parametrize("weights,match", [(np.ones(3), "shape \\(4,\\); got shape \\(3,\\)"),
+                                           (np.array([1.0, -1.0, 1.0, 1.0]), "image 11 has -1.0"),
+                                           (np.zeros(4), "all are zero"), (np.array([1.0, 1.0, np.nan, 1.0]), "image 12 has nan")])
+def test_bad_sampling_weights_are_refused_naming_the_image(weights, match):
+    with pytest.raises(JaxposeInputError, match="sampling weights.*" + match):
+        Loader(lambda i, rng: {}, np.arange(10, 14), 2, seed=0, weights=weights)
 
 
 @pytest.mark.parametrize("key,value,match", [

@@ -121,7 +121,8 @@ class HeatmapConfig:
                 f"heatmaps.chain_rotation_deg {list(self.chain_rotation_deg)}: one turn per chain of "
                 f"heatmaps.first_margin {list(self.chain_margins)} (or none)"
             )
-        if not all(isinstance(w, (int, float)) and math.isfinite(w) and w > 0 for w in self.landmark_weights):
+        if not all(isinstance(w, (int, float)) and not isinstance(w, bool) and math.isfinite(w) and w > 0
+                   for w in self.landmark_weights):
             raise JaxposeInputError(f"heatmaps.landmark_weights must be positive numbers, got {list(self.landmark_weights)}")
         if not all(math.isfinite(r) for r in self.chain_rotation_deg):
             raise JaxposeInputError(f"heatmaps.chain_rotation_deg must be finite, got {list(self.chain_rotation_deg)}")

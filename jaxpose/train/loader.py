@@ -70,12 +70,13 @@ class Loader:
         self.p = None
         if weights is not None:
             weights = np.asarray(weights, np.float64)
-            if weights.shape != self.indices.shape or not np.all(np.isfinite(weights)) or not np.all(weights >= 0) \
-                    or not weights.sum() > 0:
-                raise JaxposeInputError(
-                    f"sampling weights: expected {len(self.indices)} finite non-negative weights, not all zero, one per "
-                    f"training image; got shape {weights.shape}"
-                )
+            if weights.shape != self.indices.shape:
+                raise JaxposeInputError(f"sampling weights: expected one per training image, shape "
+                                        f"{self.indices.shape}; got shape {weights.shape}")
+            bad = ~np.isfinite(weights) | (weights < 0)
+            if bad.any() or not weights.sum() > 0:
+                where = f"image {self.indices[bad][0]} has {weights[bad][0]}" if bad.any() else "all are zero"
+                raise JaxposeInputError(f"sampling weights must be finite, non-negative and not all zero: {where}")
             self.p = weights / weights.sum()
 
     def batch_indices(self, step: int) -> np.ndarray:
