@@ -29,6 +29,7 @@ model:
   - 4
   - 4
   - 4
+  lowest_branch_blocks: 0
   head: full
   head_channels: 32
   upsample: 0
@@ -69,6 +70,7 @@ detector:
     - 4
     - 4
     - 4
+    lowest_branch_blocks: 0
     head: quarter
     head_channels: 32
     upsample: 0

@@ -103,6 +103,33 @@ def test_stem_channels_change_only_the_stem_and_stage1_inputs(stem):
 
     assert count(64) - count(stem) == stem_params(64) - stem_params(stem)
 
+
+@pytest.mark.parametrize("extra", [1, 3])
+def test_lowest_branch_blocks_add_blocks_to_the_last_stage_lowest_branch_only(extra):
+    # Each extra block is two 3x3 convs + BN at the lowest branch's channels (width * 2**3 in
+    # the four-branch net); every parameter of the plain net keeps its name and shape, so
+    # lowest_branch_blocks 0 loads the checkpoints of before.
+    def params(n):
+        model = hrnet_small(n_out=5, width=8, lowest_branch_blocks=n)
+        return jax.eval_shape(lambda: model.init(jax.random.key(0), jnp.zeros((1, 64, 64, 1))))["params"]
+
+    plain, more = params(0), params(extra)
+    c = 8 * 2**3
+    assert _n_params(more) - _n_params(plain) == extra * 2 * (9 * c * c + 2 * c)
+    flat = lambda tree: {jax.tree_util.keystr(k): v.shape for k, v in jax.tree_util.tree_leaves_with_path(tree)}
+    plain_flat, more_flat = flat(plain), flat(more)
+    assert all(more_flat[k] == v for k, v in plain_flat.items())
+    # hrnet_small's three stage modules are HRModule_0..2: the new blocks are all in the last.
+    assert {k.split("]")[0] for k in set(more_flat) - set(plain_flat)} == {"['HRModule_2'"}
+
+
+def test_lowest_branch_blocks_is_checked():
+    from jaxpose.errors import JaxposeInputError
+    from jaxpose.train.config import ModelConfig
+
+    with pytest.raises(JaxposeInputError, match="lowest_branch_blocks"):
+        ModelConfig(lowest_branch_blocks=-1)
+
 # The full and concat heads are tested on a two-stage net: the stages are covered by
 # "quarter", and each distinct network costs a compilation.
 TWO_STAGES = dict(head_channels=8, stage_modules=(1,), stage_blocks=(1,))

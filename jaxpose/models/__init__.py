@@ -23,6 +23,7 @@ def build_hrnet(cfg: "ModelConfig", n_out: int) -> HRNet:
         stage1_blocks=cfg.stage1_blocks,
         stage_modules=cfg.stage_modules,
         stage_blocks=cfg.stage_blocks,
+        lowest_branch_blocks=cfg.lowest_branch_blocks,
         head=cfg.head,
         head_channels=cfg.head_channels,
         upsample=cfg.upsample,

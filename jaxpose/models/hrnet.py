@@ -111,6 +111,7 @@ class HRModule(nn.Module):
     channels: Sequence[int]
     blocks: int
     multi_scale_output: bool = True
+    lowest_extra_blocks: int = 0  # more blocks on the lowest-resolution branch (after the others')
     dtype: jnp.dtype = jnp.float32
     conv_path: ConvPath = "xla"
     block_outputs: BlockOutputs = "auto"
@@ -122,6 +123,10 @@ class HRModule(nn.Module):
             for _ in range(self.blocks):
                 block = BasicBlock(c, dtype=self.dtype, conv_path=self.conv_path, block_outputs=self.block_outputs)
                 xs[i] = block(xs[i], train)
+        for _ in range(self.lowest_extra_blocks):  # created last: the other blocks keep their names
+            block = BasicBlock(self.channels[-1], dtype=self.dtype, conv_path=self.conv_path,
+                               block_outputs=self.block_outputs)
+            xs[-1] = block(xs[-1], train)
         if len(xs) == 1:
             return xs
         n_out = len(xs) if self.multi_scale_output else 1
@@ -162,6 +167,9 @@ class HRNet(nn.Module):
     stage1_blocks: int = 4
     stage_modules: Sequence[int] = (1, 4, 3)  # stages 2, 3, 4
     stage_blocks: Sequence[int] = (4, 4, 4)
+    # More basic blocks on the last stage's lowest-resolution branch, in each of its modules:
+    # depth where the whole crop is a few pixels (4x4 at 128 px input).
+    lowest_branch_blocks: int = 0
     head: Literal["quarter", "full", "concat"] = "quarter"
     head_channels: int = 32  # features of the concat head; of the full head's 1x1 conv (then half)
     # Stride-2 transposed convs ending the quarter / concat head, each doubling the heatmap
@@ -197,6 +205,7 @@ class HRNet(nn.Module):
                 xs = HRModule(
                     channels, blocks, multi_scale_output=not last, dtype=self.dtype, conv_path=self.conv_path,
                     block_outputs=self.block_outputs,
+                    lowest_extra_blocks=self.lowest_branch_blocks if s == n_stages - 1 else 0,
                 )(xs, train)
         y = xs[0]
         if self.head == "concat":

@@ -20,6 +20,9 @@ class ModelConfig:
     stage1_blocks: int = 4
     stage_modules: tuple[int, ...] = (1, 4, 3)  # modules of stages 2, 3, 4
     stage_blocks: tuple[int, ...] = (4, 4, 4)  # basic blocks per branch in those stages
+    # More basic blocks on the last stage's lowest-resolution branch (1/32 of the input), in
+    # each of its modules: depth where a 128-px crop is 4x4 pixels (0 official).
+    lowest_branch_blocks: int = 0
     # full: the paper's input-resolution heatmaps; concat: HRNetV2's all-branch features, 1/4 res
     head: Literal["quarter", "full", "concat"] = "full"
     head_channels: int = 32  # the concat head's features; the full head's 1x1 conv (then half: 32 -> 16)
@@ -48,6 +51,8 @@ class ModelConfig:
     def __post_init__(self):
         if not self.stem_channels >= 1:
             raise JaxposeInputError(f"stem_channels must be >= 1, got {self.stem_channels!r}")
+        if not self.lowest_branch_blocks >= 0:
+            raise JaxposeInputError(f"lowest_branch_blocks must be >= 0, got {self.lowest_branch_blocks!r}")
         try:
             check_upsample(self.head, self.upsample)
             check_head_channels(self.head_channels)
