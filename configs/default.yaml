@@ -122,6 +122,7 @@ detector:
   box_candidates: 1
   box_nms_radius: 6.0
   box_switch_ratio: 2.0
+  box_confidence_power: 0.0
   box_check_passes: 1
   test_windows: []
 train:

@@ -222,6 +222,7 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
     with np.load(run_dir / "boxes.npz") as f:
         held_boxes, box_valid = f["boxes"], f["valid"]
         box_candidates = f["candidate_boxes"] if "candidate_boxes" in f else None
+        box_confidence = f["candidate_confidence"] if "candidate_confidence" in f else None
         windows = f["candidate_window"] if "candidate_window" in f else None
     state = trained() if trained is not None else train_landmark_net(cfg, ds, points, truth, train_idx, run_dir, progress)
     checked = {}
@@ -234,7 +235,8 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
             _log.warning("detector.box_candidates and test_windows ask for %d boxes per image; the detector stage "
                          "stored %d of them: checking those", det.n_boxes, len(columns))
         held_boxes, choice, scores = choose_boxes(ds, points, cfg, truth, state.variables, held,
-                                                  box_candidates[:, columns], progress=progress)
+                                                  box_candidates[:, columns], progress=progress,
+                                                  candidate_confidence=box_confidence[:, columns])
         checked = {"box_choice": choice, "box_scores": scores}
     elif det.n_boxes > 1:
         _log.warning("detector.box_candidates and test_windows ask for %d boxes per image; the detector stage "

@@ -81,9 +81,11 @@ def predict_split(cfg: Config, ds, points, det_vars, lm_vars, progress: bool = T
     idx = np.arange(len(ds))
     blank = no_labels(len(ds), len(points), ds.camera)
     several = cfg.detector.n_boxes > 1
-    boxes, _, box_ok = detector_boxes(ds, cfg, blank, det_vars, idx, True, candidates=several, progress=progress)
+    boxes, box_conf, box_ok = detector_boxes(ds, cfg, blank, det_vars, idx, True, candidates=several,
+                                             progress=progress)
     if several:  # as in the cv_fold run: the landmark net checks the detector's peaks
-        boxes = choose_boxes(ds, points, cfg, blank, lm_vars, idx, boxes, ensemble=True, progress=progress)[0]
+        boxes = choose_boxes(ds, points, cfg, blank, lm_vars, idx, boxes, ensemble=True, progress=progress,
+                             candidate_confidence=box_conf)[0]
     uv, conf, ok = predict_landmarks(ds, points, cfg, dataclasses.replace(blank, boxes=boxes), lm_vars, idx, boxes, True,
                                      candidates=cfg.heatmaps.points_per_landmark > 1, progress=progress)
     # As in the cv_fold run: RANSAC on the candidates within the boxes' depth range, then

@@ -446,6 +446,39 @@ def test_the_landmark_net_checks_the_detectors_box_candidates(tiny, capsys, pass
     np.testing.assert_allclose(never[0], cropped[0])
 
 
+def test_the_box_check_weighs_each_score_by_the_detectors_confidence(tiny):
+    """With detector.box_confidence_power p, candidate k is rated score_k * conf_k**p (conf
+    clipped at 0) and the switch rule compares the ratings; the scores returned stay the
+    net's own."""
+    cfg, ds, truth = tiny
+    cfg = _with_heatmaps(cfg, test_rotations=1, first_margin=1.4, candidates=1, recrop=0)
+    task = landmark_task(ds, TANGO_LANDMARKS, cfg, truth)
+    variables = init_variables(task.model, (1, 64, 64, 1), seed=0, scheme="he")
+    idx = np.arange(len(ds))
+    shifted = truth.boxes + np.array([40.0, 20.0, 40.0, 20.0])
+    cands = np.stack([truth.boxes[idx], shifted[idx]], 1)
+
+    def rule(power):
+        return dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, box_switch_ratio=1.0,
+                                                                     box_confidence_power=power))
+
+    _, plain, scores = choose_boxes(ds, TANGO_LANDMARKS, rule(0.0), truth, variables, idx, cands)
+    assert 0 < plain.sum() < len(idx)  # the untrained net prefers either box somewhere
+    # The detector's confidence: candidate 1 a tenth of candidate 0's, or negative (an MSE map).
+    conf = np.stack([np.full(len(idx), 0.8), np.where(idx % 2, 0.08, -0.1)], 1)
+    _, choice, weighted_scores = choose_boxes(ds, TANGO_LANDMARKS, rule(0.5), truth, variables, idx, cands,
+                                              candidate_confidence=conf)
+    np.testing.assert_array_equal(weighted_scores, scores)
+    rated = scores * np.clip(conf, 0, None) ** 0.5
+    np.testing.assert_array_equal(choice, (rated[:, 1] > rated[:, 0]).astype(int))
+    assert not choice[idx % 2 == 0].any()  # a confidence <= 0 never wins
+    assert (choice < plain).any()  # a switch the net's score alone made is undone
+    with pytest.raises(JaxposeInputError, match="box_confidence_power 0.5: .*confidence"):
+        choose_boxes(ds, TANGO_LANDMARKS, rule(0.5), truth, variables, idx, cands)
+    with pytest.raises(JaxposeInputError, match="box_confidence_power"):
+        dataclasses.replace(cfg.detector, box_confidence_power=-1.0)
+
+
 def test_the_tasks_carry_their_sampling_weights_over_the_dataset(tiny):
     cfg, ds, truth = tiny
     assert landmark_task(ds, TANGO_LANDMARKS, cfg, truth).weights is None  # uniform: each image once an epoch

@@ -276,6 +276,12 @@ class DetectorConfig:
     box_candidates: int = 1
     box_nms_radius: float = 6.0  # heatmap pixels (of the training window) around an earlier peak that the next skips
     box_switch_ratio: float = 2.0
+    # Each candidate's check score times its centre-map peak (the detector's confidence) to
+    # this power before the switch rule compares them: the two kinds of evidence together. A
+    # lesser peak (median 0.01-0.06 of the map, against 0.82 for the top one) must then score
+    # far higher on the check to win, and where the net's confidence is low on a small
+    # satellite it does not lose to clouds. 0: the check's score alone.
+    box_confidence_power: float = 0.0
     # Passes of that check, one view each: 1 scores the first crop around each box; more
     # re-crop around the landmarks of the pass before (as the chains of heatmaps.recrop do) and
     # score the last pass, where a box beside or on part of the satellite has moved onto all of
@@ -293,6 +299,7 @@ class DetectorConfig:
         check_number("detector.sigma", self.sigma, 0)
         check_number("detector.size_weight", self.size_weight, 0, low_ok=True)
         check_count("detector.radius", self.radius, 1)
+        check_number("detector.box_confidence_power", self.box_confidence_power, 0, low_ok=True)
         if self.input_height is not None:
             _check_input_side("detector.input_height", self.input_height)
         try:  # lists from Python, not the config loader
@@ -337,6 +344,6 @@ class DetectorConfig:
 RUNTIME_FIELDS = (
     "checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop", "candidates", "candidate_min_ratio",
     "first_margin", "recrop_margin", "chain_rotation_deg", "test_rotations", "test_flips",
-    "box_candidates", "box_nms_radius", "box_switch_ratio", "box_check_passes", "test_windows",
+    "box_candidates", "box_nms_radius", "box_switch_ratio", "box_confidence_power", "box_check_passes", "test_windows",
     "conv_path", "up2_path", "block_outputs", "cache_mb", "bn_stats_images",
 )

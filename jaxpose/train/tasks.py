@@ -352,16 +352,25 @@ def predict_all(
 def choose_boxes(
     ds: PoseDataset, points: np.ndarray, cfg: Config, truth: Truth, variables: dict, indices: np.ndarray,
     candidates: Float[np.ndarray, "n c 4"], ensemble: bool = False, progress: bool = False,
+    candidate_confidence: Float[np.ndarray, "n c"] | None = None,
 ) -> tuple[Float[np.ndarray, "n 4"], Int[np.ndarray, "n"], Float[np.ndarray, "n c"]]:
     """(boxes, choice, scores) of ``indices`` from the detector's ``candidates`` (best first):
     each candidate's score is the landmark net's mean confidence over its landmarks after
     ``detector.box_check_passes`` upright passes from it (the first chain's first margin, then
     re-crops; one view: a check, not the measurement); a candidate replaces candidate 0 where
     it scores ``detector.box_switch_ratio`` times higher (the net sees no satellite on a crop
-    of clouds). ``boxes`` are the chosen candidate's boxes that its last pass cropped around:
+    of clouds), each score first multiplied by the detector's ``candidate_confidence`` (its
+    centre-map peaks, clipped at 0) to the power ``detector.box_confidence_power`` where that
+    is not 0. ``boxes`` are the chosen candidate's boxes that its last pass cropped around:
     with one pass the candidate itself, with more the landmarks' box of the pass before, which
     a re-crop has moved from a box beside the satellite onto it. ``progress``: a bar per
     candidate and pass."""
+    power = cfg.detector.box_confidence_power
+    if power and (candidate_confidence is None or np.shape(candidate_confidence) != candidates.shape[:2]):
+        raise JaxposeInputError(
+            f"detector.box_confidence_power {power}: the check needs the detector's confidence of each of the "
+            f"{candidates.shape[:2]} candidates, got {None if candidate_confidence is None else np.shape(candidate_confidence)}"
+        )
     passes = cfg.detector.box_check_passes
     check = dataclasses.replace(cfg, heatmaps=dataclasses.replace(cfg.heatmaps, test_rotations=1, recrop=passes - 1))
     scores, readable, cropped = [], [], []
@@ -376,8 +385,9 @@ def choose_boxes(
         cropped.append(last)
     scores = np.stack(scores, 1)
     rows = np.arange(len(indices))
-    best = scores.argmax(1)
-    switch = np.logical_and.reduce(readable) & (scores[rows, best] > cfg.detector.box_switch_ratio * scores[:, 0])
+    rated = scores * np.clip(candidate_confidence, 0.0, None) ** power if power else scores
+    best = rated.argmax(1)
+    switch = np.logical_and.reduce(readable) & (rated[rows, best] > cfg.detector.box_switch_ratio * rated[:, 0])
     choice = np.where(switch, best, 0)
     return np.stack(cropped, 1)[rows, choice], choice, scores
 
