@@ -181,7 +181,16 @@ detector:
   # 0.184 / 0.179.
   # (docs/results.md: "2026-12-18 05:25")
   box_check_passes: 2
-  box_switch_ratio: 1.5
+  # Each check score times the detector's own confidence (its centre-map peak) to the power
+  # 0.25 before the switch rule compares them at a ratio of 1.25 (1.5 on the score alone
+  # before): the net's confidence is low on small satellites and not low on every crop of
+  # clouds, the detector's is 0.82 on the top peak and 0.004-0.06 on lesser ones (median).
+  # Fold 1 (runs/b_f1's nets): images whose checked box has IoU < 0.5 28 -> 19, mean S after
+  # SA-LMPE 0.1629 -> 0.1558, flips 47 -> 44, S_T > 1 2 -> 1. Fold 2, as
+  # chosen on fold 1 (runs/b_f2's nets): 0.1704 -> 0.1618, flips 51 -> 48, S_T > 1 2 -> 1.
+  # (docs/results.md: "2026-12-22 14:30")
+  box_switch_ratio: 1.25
+  box_confidence_power: 0.25
   # Four more boxes from the frame at 352x224 (1.375x the training window): a satellite of
   # 40-70 px over clouds, which the training window's top four peaks miss, is found there
   # (images under IoU 0.1 after the check, fold 1 / fold 2: 11 -> 8 / 15 -> 10; mean S after
