@@ -278,7 +278,7 @@ class DetectorConfig:
     box_switch_ratio: float = 2.0
     # Each candidate's check score times its centre-map peak (the detector's confidence) to
     # this power before the switch rule compares them: the two kinds of evidence together. A
-    # lesser peak (median 0.01-0.06 of the map, against 0.82 for the top one) must then score
+    # lesser peak (median 0.004-0.06 on quick fold 1, against 0.82 for the top one) must then score
     # far higher on the check to win, and where the net's confidence is low on a small
     # satellite it does not lose to clouds. 0: the check's score alone.
     box_confidence_power: float = 0.0
