@@ -111,7 +111,7 @@ class HRModule(nn.Module):
     channels: Sequence[int]
     blocks: int
     multi_scale_output: bool = True
-    lowest_extra_blocks: int = 0  # more blocks on the lowest-resolution branch (after the others')
+    lowest_branch_blocks: int = 0  # more blocks on the lowest-resolution branch (after the others')
     dtype: jnp.dtype = jnp.float32
     conv_path: ConvPath = "xla"
     block_outputs: BlockOutputs = "auto"
@@ -123,7 +123,7 @@ class HRModule(nn.Module):
             for _ in range(self.blocks):
                 block = BasicBlock(c, dtype=self.dtype, conv_path=self.conv_path, block_outputs=self.block_outputs)
                 xs[i] = block(xs[i], train)
-        for _ in range(self.lowest_extra_blocks):  # created last: the other blocks keep their names
+        for _ in range(self.lowest_branch_blocks):  # created last: the other blocks keep their names
             block = BasicBlock(self.channels[-1], dtype=self.dtype, conv_path=self.conv_path,
                                block_outputs=self.block_outputs)
             xs[-1] = block(xs[-1], train)
@@ -205,7 +205,7 @@ class HRNet(nn.Module):
                 xs = HRModule(
                     channels, blocks, multi_scale_output=not last, dtype=self.dtype, conv_path=self.conv_path,
                     block_outputs=self.block_outputs,
-                    lowest_extra_blocks=self.lowest_branch_blocks if s == n_stages - 1 else 0,
+                    lowest_branch_blocks=self.lowest_branch_blocks if s == n_stages - 1 else 0,
                 )(xs, train)
         y = xs[0]
         if self.head == "concat":

@@ -51,8 +51,7 @@ class ModelConfig:
     def __post_init__(self):
         if not self.stem_channels >= 1:
             raise JaxposeInputError(f"stem_channels must be >= 1, got {self.stem_channels!r}")
-        if not self.lowest_branch_blocks >= 0:
-            raise JaxposeInputError(f"lowest_branch_blocks must be >= 0, got {self.lowest_branch_blocks!r}")
+        check_count("model.lowest_branch_blocks", self.lowest_branch_blocks, 0)
         try:
             check_upsample(self.head, self.upsample)
             check_head_channels(self.head_channels)
