@@ -20,7 +20,7 @@ import pytest
 # it, and the tests that set XLA_FLAGS for them add to it.
 _flags = os.environ.get("XLA_FLAGS", "")
 if os.environ.get("JAXPOSE_TEST_XLA_OPT") != "default" and "--xla_backend_optimization_level" not in _flags:
-    os.environ["XLA_FLAGS"] = f"{_flags} --xla_backend_optimization_level=0".strip()
+    os.environ["XLA_FLAGS"] = f"{_flags} --xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false".strip()
 
 import jax  # noqa: E402
 

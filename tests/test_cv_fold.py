@@ -1,6 +1,7 @@
 """experiments.cv_fold end to end on a tiny config: every stage, the report, resume after a kill."""
 
 import json
+import textwrap
 import time
 
 import cv2
@@ -174,29 +175,60 @@ def test_a_resume_checks_the_stored_boxes_its_settings_ask_for(killed_then_resum
             assert metrics["boxes_switched"] == int((f["box_choice"] > 0).sum())
 
 
-def test_the_net_trained_beside_the_detector_is_the_one_trained_alone(killed_then_resumed):
-    """The fixture's run trained the landmark net in a thread beside the detector; trained
-    alone (as with --sequential-training) it has the same parameters, bit for bit."""
-    import dataclasses
-
+# In a subprocess with the compiler users get: under the suite's
+# `--xla_cpu_use_fusion_emitters=false` (tests/conftest.py) the net trained beside the detector
+# differs from the one trained alone, deterministically, by rounding that Adam amplifies on
+# the tiny nets' near-zero gradients. One-stage nets: the least the two train steps compile.
+BESIDE_THEN_ALONE = textwrap.dedent(
+    """
+    import dataclasses, json, sys
+    from pathlib import Path
     import jax
-
+    import numpy as np
+    from experiments import cv_fold
     from jaxpose.config import load_config
     from jaxpose.data import fold_indices, open_split
     from jaxpose.landmarks import read_landmarks
+    from jaxpose.train.loop import train
+    from jaxpose.train.tasks import detector_task
+
+    config, fixture_run, out = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])
+    one_stage = ["{width: 8, stage1_planes: 8, stage1_blocks: 1, stage_modules: [1], stage_blocks: [1], head: quarter}"]
+    cfg = load_config(config, [f"model={one_stage[0]}", f"detector.model={one_stage[0]}"])
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, fold=2))
+    ds = open_split(cfg.data.root, "train")
+    train_idx, _ = fold_indices(len(ds), 2)
+    points = np.asarray(read_landmarks(fixture_run / "landmarks.json").points)
+    truth = cv_fold.load_truth(fixture_run)
+    # As cv_fold's run_fold does: the landmark net in a BackgroundTraining thread while the
+    # detector trains in the main one.
+    beside = cv_fold.BackgroundTraining(
+        lambda on_step: cv_fold.train_landmark_net(cfg, ds, points, truth, train_idx, out / "beside", False, on_step))
+    train(detector_task(ds, cfg, truth), cfg.detector.train, train_idx, out / "detector", config={}, progress=False)
+    beside = beside.join()
+    alone = cv_fold.train_landmark_net(cfg, ds, points, truth, train_idx, out / "alone", False)
+    pairs = list(zip(jax.tree.leaves((alone.params, alone.batch_stats)), jax.tree.leaves((beside.params, beside.batch_stats))))
+    print(json.dumps({"steps": [int(alone.step), int(beside.step)], "leaves": len(pairs),
+                      "equal": sum(bool(np.array_equal(np.asarray(a), np.asarray(b))) for a, b in pairs)}))
+    """
+)
+
+
+def test_the_net_trained_beside_the_detector_is_the_one_trained_alone(killed_then_resumed, tmp_path):
+    """cv_fold trains the landmark net in a thread beside the detector; trained alone (as with
+    --sequential-training) it has the same parameters, bit for bit."""
+    import os
+    import subprocess
+    import sys
 
     tmp, args, _, _ = killed_then_resumed
-    cfg = load_config(args[1], [])
-    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, fold=2))
-    ds = open_split(tmp / "synthetic", "train")
-    train_idx, _ = fold_indices(len(ds), 2)
-    points = np.asarray(read_landmarks(tmp / "run" / "landmarks.json").points)
-    truth = cv_fold.load_truth(tmp / "run")
-    beside = cv_fold.train_landmark_net(cfg, ds, points, truth, train_idx, tmp / "run", False)  # its last checkpoint
-    alone = cv_fold.train_landmark_net(cfg, ds, points, truth, train_idx, tmp / "alone", False)
-    assert int(alone.step) == int(beside.step) > 0
-    for a, b in zip(jax.tree.leaves((alone.params, alone.batch_stats)), jax.tree.leaves((beside.params, beside.batch_stats))):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    flags = os.environ.get("XLA_FLAGS", "").replace("--xla_cpu_use_fusion_emitters=false", "")
+    proc = subprocess.run([sys.executable, "-c", BESIDE_THEN_ALONE, args[1], str(tmp / "run"), str(tmp_path)],
+                          capture_output=True, text=True, env={**os.environ, "XLA_FLAGS": flags}, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result["steps"][0] == result["steps"][1] > 0
+    assert result["equal"] == result["leaves"] > 0
 
 
 def test_background_training_stops_at_its_next_step_and_passes_errors_on():
