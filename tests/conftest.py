@@ -12,10 +12,12 @@ import tempfile
 
 import pytest
 
-# XLA's CPU backend without LLVM's optimisation passes: the suite's time is mostly compiling
-# programs that then run a few times on tiny shapes (4 min 20 s against 6 min 30 s, the same
-# tests passing; docs/results.md, "2026-12-17 01:08"). JAXPOSE_TEST_XLA_OPT=default runs the
-# suite with the compiler users get. Set before JAX starts its backend (and only if the
+# XLA's CPU backend without LLVM's optimisation passes, and with its loop emitters instead of
+# the MLIR fusion emitters: the suite's time is mostly compiling programs that then run a few
+# times on tiny shapes (the level: 4 min 20 s against 6 min 30 s, docs/results.md, "2026-12-17
+# 01:08"; the emitters: a third less CPU, "2026-12-22 17:00"; one test needs the users'
+# emitters and runs in a subprocess without them, tests/test_cv_fold.py).
+# JAXPOSE_TEST_XLA_OPT=default runs the suite with the compiler users get. Set before JAX starts its backend (and only if the
 # level is not set already: xdist's workers inherit the controller's); subprocesses inherit
 # it, and the tests that set XLA_FLAGS for them add to it.
 _flags = os.environ.get("XLA_FLAGS", "")

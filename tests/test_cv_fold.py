@@ -177,8 +177,8 @@ def test_a_resume_checks_the_stored_boxes_its_settings_ask_for(killed_then_resum
 
 # In a subprocess with the compiler users get: under the suite's
 # `--xla_cpu_use_fusion_emitters=false` (tests/conftest.py) the net trained beside the detector
-# differs from the one trained alone, deterministically, by rounding that Adam amplifies on
-# the tiny nets' near-zero gradients. One-stage nets: the least the two train steps compile.
+# differs from the one trained alone, deterministically (probably rounding, which Adam amplifies
+# on the tiny nets' near-zero gradients). One-stage nets: the least the two train steps compile.
 BESIDE_THEN_ALONE = textwrap.dedent(
     """
     import dataclasses, json, sys
@@ -193,8 +193,8 @@ BESIDE_THEN_ALONE = textwrap.dedent(
     from jaxpose.train.tasks import detector_task
 
     config, fixture_run, out = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])
-    one_stage = ["{width: 8, stage1_planes: 8, stage1_blocks: 1, stage_modules: [1], stage_blocks: [1], head: quarter}"]
-    cfg = load_config(config, [f"model={one_stage[0]}", f"detector.model={one_stage[0]}"])
+    one_stage = "{width: 8, stage1_planes: 8, stage1_blocks: 1, stage_modules: [1], stage_blocks: [1], head: quarter}"
+    cfg = load_config(config, [f"model={one_stage}", f"detector.model={one_stage}"])
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, fold=2))
     ds = open_split(cfg.data.root, "train")
     train_idx, _ = fold_indices(len(ds), 2)
