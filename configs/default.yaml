@@ -112,6 +112,7 @@ detector:
     prefetch: 4
     log_every: 20
     bn_stats_images: 0
+    ensemble: 1
   input_size: 512
   input_height: null
   loss: mse
@@ -158,6 +159,8 @@ train:
   prefetch: 4
   log_every: 20
   bn_stats_images: 0
+  # nets trained with seeds seed, seed + 1, ...; their heatmaps averaged at prediction
+  ensemble: 1
 pose:
   conf_threshold: 0.23
   ransac_reproj_px: 3.0

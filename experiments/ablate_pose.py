@@ -89,11 +89,17 @@ class Run:
         """(detector, landmark net) variables, restored once. Their checkpoints must be there:
         restoring goes through the training loop, which would otherwise train afresh."""
         if self._nets is None:
+            ensembles = {k: v for k, v in (("train.ensemble", self.cfg.train.ensemble),
+                                            ("detector.train.ensemble", self.cfg.detector.train.ensemble)) if v > 1}
+            if ensembles:
+                raise JaxposeInputError(
+                    f"{self.dir}: the ablations study one detector and one landmark net; this run trains ensembles ("
+                    + ", ".join(f"{k} = {v}" for k, v in ensembles.items()) + ")")
             for name, epochs in (("detector", self.cfg.detector.train.epochs), ("landmark_net", self.cfg.train.epochs)):
                 ckpt = self.dir / name / "checkpoints"
                 if epochs > 0 and not (ckpt.is_dir() and any(p.name.isdigit() for p in ckpt.iterdir())):
                     raise JaxposeInputError(f"{ckpt}: no checkpoint of the trained {name}")
-            self._nets = predict_test.trained_variables(self.cfg, self.dir, self.ds, self.points)
+            self._nets = tuple(n.variables for n in predict_test.trained_nets(self.cfg, self.dir, self.ds, self.points))
         return self._nets
 
     def landmarks(self, cfg: Config, variables: dict, indices: np.ndarray, boxes: np.ndarray):

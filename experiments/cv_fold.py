@@ -72,7 +72,10 @@ from jaxpose.pose.sharded import pad_batch
 from jaxpose.report import figures, tables
 from jaxpose.stages import StageRunner
 from jaxpose.train.checkpoint import config_differences
+from jaxpose.train.config import TrainConfig
+from jaxpose.train.ensemble import stack_variables
 from jaxpose.train.loop import train
+from jaxpose.train.state import TrainState
 from jaxpose.train.tasks import (
     Truth,
     choose_boxes,
@@ -142,14 +145,59 @@ def sections(cfg: Config, names: tuple[str, ...]) -> dict:
     return {k: full[k] for k in names}
 
 
+@dataclasses.dataclass(frozen=True)
+class Trained:
+    """The trained nets of one stage: one net, or the members of an ensemble (``ensemble`` in
+    its train section), whose outputs the predictions average."""
+
+    states: tuple[TrainState, ...]
+
+    @property
+    def ensemble(self) -> bool:
+        return len(self.states) > 1
+
+    @property
+    def variables(self) -> dict:
+        """The net's variables, or the members' stacked on a leading axis."""
+        if not self.ensemble:
+            return self.states[0].variables
+        return stack_variables([s.variables for s in self.states])
+
+
+def ensemble_member(run: TrainConfig, k: int) -> TrainConfig:
+    """The settings of member ``k`` of ``run.ensemble``: a single net's, seeded ``run.seed + k``,
+    so that member 0 is the net a run without an ensemble trains, checkpoints included."""
+    return dataclasses.replace(run, seed=run.seed + k, ensemble=1)
+
+
+def member_dir(base: Path, k: int) -> Path:
+    return base if k == 0 else base.with_name(f"{base.name}_member{k}")
+
+
+def train_ensemble(task, run: TrainConfig, train_idx, out: Path, config_of: Callable[[TrainConfig], dict],
+                   progress: bool, on_step=None) -> Trained:
+    """``run.ensemble`` nets of ``task``, one after the other into ``out``, ``out_member1``, ...,
+    each stored with ``config_of(its settings)`` and resumed from its checkpoints."""
+    members = [ensemble_member(run, k) for k in range(run.ensemble)]
+    return Trained(tuple(train(task, m, train_idx, member_dir(out, k), config=config_of(m), resume=True,
+                               progress=progress, on_step=on_step) for k, m in enumerate(members)))
+
+
+def train_detector(cfg, ds, truth, train_idx, run_dir: Path, progress: bool) -> Trained:
+    """The detector's training, or its ensemble's (as ``train_landmark_net``)."""
+    def config_of(run: TrainConfig) -> dict:
+        return sections(dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, train=run)), DETECTOR_SECTIONS)
+
+    return train_ensemble(detector_task(ds, cfg, truth), cfg.detector.train, train_idx, run_dir / "detector",
+                          config_of, progress)
+
+
 def stage_detector(cfg, ds, truth, train_idx, held, run_dir: Path, progress: bool) -> dict:
-    task = detector_task(ds, cfg, truth)
-    run = cfg.detector.train
-    state = train(task, run, train_idx, run_dir / "detector", config=sections(cfg, DETECTOR_SECTIONS),
-                  resume=True, progress=progress)
+    nets = train_detector(cfg, ds, truth, train_idx, run_dir, progress)
     det = cfg.detector
     several = det.n_boxes > 1
-    boxes, conf, valid = detector_boxes(ds, cfg, truth, state.variables, held, candidates=several, progress=progress)
+    boxes, conf, valid = detector_boxes(ds, cfg, truth, nets.variables, held, nets.ensemble, candidates=several,
+                                        progress=progress)
     # boxes / confidence: the top peak's; with detector.box_candidates or test_windows, all
     # of them too (the landmark net chooses among them once trained), with the window
     # (width, height) each came from.
@@ -161,11 +209,14 @@ def stage_detector(cfg, ds, truth, train_idx, held, run_dir: Path, progress: boo
     return {**iou_report(truth.boxes[held][valid], arrays["boxes"][valid]), "skipped_images": int((~valid).sum())}
 
 
-def train_landmark_net(cfg, ds, points, truth, train_idx, run_dir: Path, progress: bool, on_step=None):
-    """The landmark net's training (resumed from its checkpoints; returns at once if finished)."""
-    task = landmark_task(ds, points, cfg, truth)
-    return train(task, cfg.train, train_idx, run_dir / "landmark_net", config=sections(cfg, LANDMARK_SECTIONS),
-                 resume=True, progress=progress, on_step=on_step)
+def train_landmark_net(cfg, ds, points, truth, train_idx, run_dir: Path, progress: bool, on_step=None) -> Trained:
+    """The landmark net's training, or its ensemble's (resumed from the checkpoints; returns at
+    once if finished)."""
+    def config_of(run: TrainConfig) -> dict:
+        return sections(dataclasses.replace(cfg, train=run), LANDMARK_SECTIONS)
+
+    return train_ensemble(landmark_task(ds, points, cfg, truth), cfg.train, train_idx, run_dir / "landmark_net",
+                          config_of, progress, on_step)
 
 
 class _Stopped(Exception):
@@ -224,7 +275,7 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
         box_candidates = f["candidate_boxes"] if "candidate_boxes" in f else None
         box_confidence = f["candidate_confidence"] if "candidate_confidence" in f else None
         windows = f["candidate_window"] if "candidate_window" in f else None
-    state = trained() if trained is not None else train_landmark_net(cfg, ds, points, truth, train_idx, run_dir, progress)
+    nets = trained() if trained is not None else train_landmark_net(cfg, ds, points, truth, train_idx, run_dir, progress)
     checked = {}
     det = cfg.detector  # its box settings are runtime ones: a resumed run may have changed them
     if box_candidates is not None and det.n_boxes > 1:
@@ -234,8 +285,8 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
         if len(columns) < det.n_boxes:
             _log.warning("detector.box_candidates and test_windows ask for %d boxes per image; the detector stage "
                          "stored %d of them: checking those", det.n_boxes, len(columns))
-        held_boxes, choice, scores = choose_boxes(ds, points, cfg, truth, state.variables, held,
-                                                  box_candidates[:, columns], progress=progress,
+        held_boxes, choice, scores = choose_boxes(ds, points, cfg, truth, nets.variables, held,
+                                                  box_candidates[:, columns], nets.ensemble, progress=progress,
                                                   candidate_confidence=box_confidence[:, columns])
         checked = {"box_choice": choice, "box_scores": scores}
     elif det.n_boxes > 1:
@@ -244,8 +295,8 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
     boxes = np.array(truth.boxes, copy=True)
     boxes[held] = np.where(box_valid[:, None], held_boxes, truth.boxes[held])
     candidates = cfg.heatmaps.points_per_landmark > 1
-    uv, conf, valid = predict_landmarks(ds, points, cfg, truth, state.variables, held, boxes, candidates=candidates,
-                                        progress=progress)
+    uv, conf, valid = predict_landmarks(ds, points, cfg, truth, nets.variables, held, boxes, nets.ensemble,
+                                        candidates=candidates, progress=progress)
     valid &= box_valid
     # uv / confidence: the decoder's point per landmark; with candidates, all of them too.
     arrays = {"uv": uv[:, :, 0], "confidence": conf[:, :, 0], "candidates_uv": uv, "candidates_confidence": conf} \

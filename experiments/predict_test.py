@@ -31,10 +31,7 @@ from jaxpose.io import atomic_write_json
 from jaxpose.landmarks import read_landmarks
 from jaxpose.metrics import write_submission
 from jaxpose.train.ensemble import stack_variables
-from jaxpose.train.loop import train
-from jaxpose.train.tasks import (
-    Truth, choose_boxes, detector_boxes, detector_task, landmark_task, predict_landmarks,
-)
+from jaxpose.train.tasks import Truth, choose_boxes, detector_boxes, predict_landmarks
 
 TEST_SPLITS = {"speed": ("test", "real_test"), "speedplus": ("lightbox", "sunlamp")}
 HELD_OUT_LABELS = "test_labels.json"
@@ -59,16 +56,13 @@ def fold_config(fold_dir: Path) -> Config:
     return build_config(Config, json.loads((fold_dir / "config.json").read_text()), str(fold_dir / "config.json"))
 
 
-def trained_variables(cfg: Config, fold_dir: Path, train_ds, points: np.ndarray) -> tuple[dict, dict]:
-    """The fold's detector and landmark net, restored from their final checkpoints."""
+def trained_nets(cfg: Config, fold_dir: Path, train_ds, points: np.ndarray) -> tuple[cv_fold.Trained, cv_fold.Trained]:
+    """The fold's detector and landmark net (each one net or an ensemble's members), restored
+    from their final checkpoints."""
     train_idx, _ = fold_indices(len(train_ds), cfg.train.fold, cfg.data.n_folds)
     truth = cv_fold.load_truth(fold_dir)
-    restore = dict(resume=True, progress=False)
-    det = train(detector_task(train_ds, cfg, truth), cfg.detector.train, train_idx, fold_dir / "detector",
-                config=cv_fold.sections(cfg, cv_fold.DETECTOR_SECTIONS), **restore)
-    lm = train(landmark_task(train_ds, points, cfg, truth), cfg.train, train_idx, fold_dir / "landmark_net",
-               config=cv_fold.sections(cfg, cv_fold.LANDMARK_SECTIONS), **restore)
-    return det.variables, lm.variables
+    return (cv_fold.train_detector(cfg, train_ds, truth, train_idx, fold_dir, progress=False),
+            cv_fold.train_landmark_net(cfg, train_ds, points, truth, train_idx, fold_dir, progress=False))
 
 
 def no_labels(n: int, k: int, camera) -> Truth:
@@ -101,9 +95,9 @@ def run(run_dir: Path, out: Path, progress: bool = True) -> dict:
     root = Path(cfg.data.root)
     points = np.asarray(read_landmarks(dirs[0] / "landmarks.json").points)
     train_ds = open_split(root, train_split(root), scale=cfg.data.scale, skip_bad=cfg.data.skip_bad)
-    variables = [trained_variables(fold_config(d), d, train_ds, points) for d in dirs]
-    det_vars = stack_variables([v[0] for v in variables])
-    lm_vars = stack_variables([v[1] for v in variables])
+    nets = [trained_nets(fold_config(d), d, train_ds, points) for d in dirs]
+    # Every fold's nets, and every member of a fold's ensemble, weigh alike in the averages.
+    det_vars, lm_vars = (stack_variables([s.variables for fold in nets for s in fold[i].states]) for i in (0, 1))
 
     names, qs, ts, summary = [], [], [], {"folds": len(dirs), "splits": {}}
     for split in TEST_SPLITS[detect_layout(root)]:

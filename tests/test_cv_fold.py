@@ -205,8 +205,8 @@ BESIDE_THEN_ALONE = textwrap.dedent(
     beside = cv_fold.BackgroundTraining(
         lambda on_step: cv_fold.train_landmark_net(cfg, ds, points, truth, train_idx, out / "beside", False, on_step))
     train(detector_task(ds, cfg, truth), cfg.detector.train, train_idx, out / "detector", config={}, progress=False)
-    beside = beside.join()
-    alone = cv_fold.train_landmark_net(cfg, ds, points, truth, train_idx, out / "alone", False)
+    beside = beside.join().states[0]
+    alone = cv_fold.train_landmark_net(cfg, ds, points, truth, train_idx, out / "alone", False).states[0]
     pairs = list(zip(jax.tree.leaves((alone.params, alone.batch_stats)), jax.tree.leaves((beside.params, beside.batch_stats))))
     print(json.dumps({"steps": [int(alone.step), int(beside.step)], "leaves": len(pairs),
                       "equal": sum(bool(np.array_equal(np.asarray(a), np.asarray(b))) for a, b in pairs)}))

@@ -227,10 +227,15 @@ class TrainConfig:
     # over the last ~20 batches. 0: the running averages (the paper's). Computed once after
     # training and stored beside the checkpoints (jaxpose.train.loop).
     bn_stats_images: int = 0
+    # This many nets trained alike but for their seeds (seed, seed + 1, ...), their heatmaps (or
+    # the detector's maps) averaged at prediction, as the paper averages its fold models (not in
+    # the paper for one fold). Each costs one more training and one more forward pass per crop.
+    ensemble: int = 1
 
     def __post_init__(self):
         # The name alone: this section is ``train`` or ``detector.train``.
         check_count("bn_stats_images", self.bn_stats_images, 0)
+        check_count("ensemble", self.ensemble, 1)
         if 0 < self.bn_stats_images < self.batch_size:
             raise JaxposeInputError(
                 f"bn_stats_images = {self.bn_stats_images} holds no batch of batch_size = {self.batch_size}: "
