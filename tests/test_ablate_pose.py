@@ -270,6 +270,16 @@ def test_cli_names_the_missing_file(tmp_path, small_run, capsys):
     run = small_run[-1]
     assert ablate_pose.main(["--run", str(run), "--parts", "decoders", "--no-progress"]) == 2
     assert f"{run / 'detector' / 'checkpoints'}: no checkpoint" in capsys.readouterr().err
+    # A run of ensembles (train.ensemble) is refused before anything is restored.
+    import shutil
+
+    ensembles = tmp_path / "ensembles"
+    shutil.copytree(run, ensembles)
+    config = json.loads((ensembles / "config.json").read_text())
+    config["train"]["ensemble"] = 2
+    (ensembles / "config.json").write_text(json.dumps(config))
+    assert ablate_pose.main(["--run", str(ensembles), "--parts", "decoders", "--no-progress"]) == 2
+    assert "this run trains ensembles (train.ensemble = 2)" in capsys.readouterr().err
 
 
 def test_the_run_is_read_with_the_boxes_its_landmarks_were_cropped_from(tmp_path, small_run):

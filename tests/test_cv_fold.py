@@ -5,6 +5,7 @@ import textwrap
 import time
 
 import cv2
+import jax
 import numpy as np
 import pytest
 
@@ -201,22 +202,32 @@ BESIDE_THEN_ALONE = textwrap.dedent(
     points = np.asarray(read_landmarks(fixture_run / "landmarks.json").points)
     truth = cv_fold.load_truth(fixture_run)
     # As cv_fold's run_fold does: the landmark net in a BackgroundTraining thread while the
-    # detector trains in the main one.
+    # detector trains in the main one; there an ensemble of two (train.ensemble), whose first
+    # member must be the single net.
+    pair = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, ensemble=2))
     beside = cv_fold.BackgroundTraining(
-        lambda on_step: cv_fold.train_landmark_net(cfg, ds, points, truth, train_idx, out / "beside", False, on_step))
+        lambda on_step: cv_fold.train_landmark_net(pair, ds, points, truth, train_idx, out / "beside", False, on_step))
     train(detector_task(ds, cfg, truth), cfg.detector.train, train_idx, out / "detector", config={}, progress=False)
-    beside = beside.join().states[0]
+    members = beside.join().states
     alone = cv_fold.train_landmark_net(cfg, ds, points, truth, train_idx, out / "alone", False).states[0]
-    pairs = list(zip(jax.tree.leaves((alone.params, alone.batch_stats)), jax.tree.leaves((beside.params, beside.batch_stats))))
-    print(json.dumps({"steps": [int(alone.step), int(beside.step)], "leaves": len(pairs),
-                      "equal": sum(bool(np.array_equal(np.asarray(a), np.asarray(b))) for a, b in pairs)}))
+
+    def equal(a, b):
+        pairs = list(zip(*(jax.tree.leaves((s.params, s.batch_stats)) for s in (a, b))))
+        return len(pairs), sum(bool(np.array_equal(np.asarray(x), np.asarray(y))) for x, y in pairs)
+
+    leaves, same = equal(alone, members[0])
+    print(json.dumps({"steps": [int(alone.step)] + [int(m.step) for m in members], "leaves": leaves, "equal": same,
+                      "member1_equal": equal(members[0], members[1])[1],
+                      "member1_dir": (out / "beside" / "landmark_net_member1" / "checkpoints").is_dir()}))
     """
 )
 
 
 def test_the_net_trained_beside_the_detector_is_the_one_trained_alone(killed_then_resumed, tmp_path):
     """cv_fold trains the landmark net in a thread beside the detector; trained alone (as with
-    --sequential-training) it has the same parameters, bit for bit."""
+    --sequential-training) it has the same parameters, bit for bit. So has the first member of
+    an ensemble (``train.ensemble``); the second, seeded one more, has other parameters and its
+    own folder."""
     import os
     import subprocess
     import sys
@@ -227,8 +238,40 @@ def test_the_net_trained_beside_the_detector_is_the_one_trained_alone(killed_the
                           capture_output=True, text=True, env={**os.environ, "XLA_FLAGS": flags}, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert result["steps"][0] == result["steps"][1] > 0
+    assert result["steps"][0] == result["steps"][1] == result["steps"][2] > 0
     assert result["equal"] == result["leaves"] > 0
+    assert result["member1_equal"] < result["leaves"] and result["member1_dir"]
+
+
+def test_an_ensemble_of_one_net_twice_predicts_as_the_net(killed_then_resumed, tmp_path):
+    """The landmark_net stage with an ensemble (stacked variables, averaged maps) of the run's
+    own net twice writes the predictions the net alone wrote: boxes checked, landmarks and
+    their candidates."""
+    import dataclasses
+    import shutil
+
+    from jaxpose.config import load_config
+    from jaxpose.data import fold_indices, open_training_split
+    from jaxpose.landmarks import read_landmarks
+
+    tmp, args, _, _ = killed_then_resumed
+    run = tmp / "run"  # the landmark_net stage finished before the kill
+    cfg = load_config(args[1], [])
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, fold=2))
+    ds = open_training_split(cfg.data)
+    train_idx, held = fold_indices(len(ds), 2, cfg.data.n_folds)
+    points = np.asarray(read_landmarks(run / "landmarks.json").points)
+    truth = cv_fold.load_truth(run)
+    net = cv_fold.train_landmark_net(cfg, ds, points, truth, train_idx, run, False)  # restored, not trained
+    assert not net.ensemble
+    twice = cv_fold.Trained(net.states * 2)
+    assert twice.ensemble and jax.tree.leaves(twice.variables)[0].shape[0] == 2
+    shutil.copy(run / "boxes.npz", tmp_path)
+    cv_fold.stage_landmark_net(cfg, ds, points, truth, train_idx, held, tmp_path, False, trained=lambda: twice)
+    with np.load(run / "landmarks_pred.npz") as one, np.load(tmp_path / "landmarks_pred.npz") as two:
+        assert sorted(one.files) == sorted(two.files) and "candidates_uv" in one.files and "box_choice" in one.files
+        for k in one.files:
+            np.testing.assert_allclose(two[k], one[k], atol=1e-3, err_msg=k)
 
 
 def test_background_training_stops_at_its_next_step_and_passes_errors_on():
