@@ -14,6 +14,10 @@ stage it reached; training resumes from its last checkpoint):
   landmark_net  train the landmark HRNet on the other folds; landmarks of the held-out
                 fold, from crops around the detector's boxes (checked by the net itself
                 with detector.box_candidates > 1)
+
+With ``train.ensemble: n`` (``detector.train.ensemble``) a stage trains n nets, seeded
+train.seed, train.seed + 1, ..., one after the other into ``landmark_net``,
+``landmark_net_member1``, ... (``detector``, ...), and predicts with their maps averaged.
   init          RANSAC PnP on the predicted landmarks
   refine        SA-LMPE over the whole fold in one batched call
   score         metrics_scores.json: the paper's Table 1 before and after SA-LMPE
