@@ -280,6 +280,7 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
         box_confidence = f["candidate_confidence"] if "candidate_confidence" in f else None
         windows = f["candidate_window"] if "candidate_window" in f else None
     nets = trained() if trained is not None else train_landmark_net(cfg, ds, points, truth, train_idx, run_dir, progress)
+    variables = nets.variables  # an ensemble's members stacked once, for the check and the chains
     checked = {}
     det = cfg.detector  # its box settings are runtime ones: a resumed run may have changed them
     if box_candidates is not None and det.n_boxes > 1:
@@ -289,7 +290,7 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
         if len(columns) < det.n_boxes:
             _log.warning("detector.box_candidates and test_windows ask for %d boxes per image; the detector stage "
                          "stored %d of them: checking those", det.n_boxes, len(columns))
-        held_boxes, choice, scores = choose_boxes(ds, points, cfg, truth, nets.variables, held,
+        held_boxes, choice, scores = choose_boxes(ds, points, cfg, truth, variables, held,
                                                   box_candidates[:, columns], nets.ensemble, progress=progress,
                                                   candidate_confidence=box_confidence[:, columns])
         checked = {"box_choice": choice, "box_scores": scores}
@@ -299,7 +300,7 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
     boxes = np.array(truth.boxes, copy=True)
     boxes[held] = np.where(box_valid[:, None], held_boxes, truth.boxes[held])
     candidates = cfg.heatmaps.points_per_landmark > 1
-    uv, conf, valid = predict_landmarks(ds, points, cfg, truth, nets.variables, held, boxes, nets.ensemble,
+    uv, conf, valid = predict_landmarks(ds, points, cfg, truth, variables, held, boxes, nets.ensemble,
                                         candidates=candidates, progress=progress)
     valid &= box_valid
     # uv / confidence: the decoder's point per landmark; with candidates, all of them too.
