@@ -1,4 +1,4 @@
-"""Fold ensembles (paper §4.2): the fold models' heatmaps averaged, one vmapped call."""
+"""Ensembles (paper §4.2: of the fold models): the models' heatmaps averaged in one jitted call."""
 
 from __future__ import annotations
 
@@ -22,6 +22,10 @@ def ensemble_heatmaps(
     to_maps: Callable[[Array], Array] = lambda out: out,
 ) -> Float[Array, "b ho wo k"]:
     """The mean over the stacked models of ``to_maps`` of each one's output (the heatmaps
-    of a net whose raw output is not one, e.g. a spatial-softmax net's logits)."""
-    per_model = jax.vmap(lambda v: to_maps(model.apply(v, images, train=False)))(stacked)
+    of a net whose raw output is not one, e.g. a spatial-softmax net's logits).
+
+    The models run one after the other (``lax.map``), not vmapped: on XLA's CPU backend a
+    vmap over the kernels becomes grouped convolutions, 5x the time of two nets in turn
+    (docs/results.md, "2026-12-24 00:05")."""
+    per_model = jax.lax.map(lambda v: to_maps(model.apply(v, images, train=False)), stacked)
     return per_model.mean(axis=0)
