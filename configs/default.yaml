@@ -112,6 +112,7 @@ detector:
     prefetch: 4
     log_every: 20
     bn_stats_images: 0
+    # detectors trained with seeds seed, seed + 1, ...; their maps averaged at prediction
     ensemble: 1
   input_size: 512
   input_height: null

@@ -44,6 +44,7 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
+import functools
 import json
 import logging
 import sys
@@ -160,9 +161,9 @@ class Trained:
     def ensemble(self) -> bool:
         return len(self.states) > 1
 
-    @property
+    @functools.cached_property
     def variables(self) -> dict:
-        """The net's variables, or the members' stacked on a leading axis."""
+        """The net's variables, or the members' stacked on a leading axis (stacked once)."""
         if not self.ensemble:
             return self.states[0].variables
         return stack_variables([s.variables for s in self.states])
@@ -280,7 +281,7 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
         box_confidence = f["candidate_confidence"] if "candidate_confidence" in f else None
         windows = f["candidate_window"] if "candidate_window" in f else None
     nets = trained() if trained is not None else train_landmark_net(cfg, ds, points, truth, train_idx, run_dir, progress)
-    variables = nets.variables  # an ensemble's members stacked once, for the check and the chains
+    variables = nets.variables
     checked = {}
     det = cfg.detector  # its box settings are runtime ones: a resumed run may have changed them
     if box_candidates is not None and det.n_boxes > 1:
