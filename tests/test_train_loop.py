@@ -195,7 +195,7 @@ def test_loss_falls_when_overfitting_a_few_crops(tiny, tmp_path):
     assert losses[-1] < 0.5 * losses[0]
 
 
-def test_the_ensemble_equals_the_loop(tiny, uninterrupted):
+def test_the_ensemble_is_the_mean_of_its_models(tiny, uninterrupted):
     _, _, task, _, _ = tiny
     _, trained = uninterrupted
     folds = [trained.variables, init_variables(task.model, (1, 64, 64, 1), 1), init_variables(task.model, (1, 64, 64, 1), 2)]
