@@ -3,7 +3,7 @@
     python -m experiments.predict_test --run runs/quick [--out runs/quick/submission.csv]
 
 The fold models' outputs are averaged (paper §4.2: the six landmark nets' heatmaps, and
-likewise the detectors' maps) in one vmapped call, then decoded, initialised with RANSAC PnP
+likewise the detectors' maps) in one jitted call, then decoded, initialised with RANSAC PnP
 and refined with SA-LMPE. Rows: ``test`` then ``real_test`` (SPEED), or ``lightbox`` then
 ``sunlamp`` (SPEED+), each split only if present. When the synthetic set's held-out labels
 (``test_labels.json``) exist, the submission is scored with experiments.score.
