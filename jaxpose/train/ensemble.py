@@ -26,6 +26,6 @@ def ensemble_heatmaps(
 
     The models run one after the other (``lax.map``), not vmapped: on XLA's CPU backend a
     vmap over the kernels becomes grouped convolutions, 5x the time of two nets in turn
-    (docs/results.md, "2026-12-24 00:30")."""
+    (docs/results.md, "2026-12-24 00:25")."""
     per_model = jax.lax.map(lambda v: to_maps(model.apply(v, images, train=False)), stacked)
     return per_model.mean(axis=0)
