@@ -14,14 +14,14 @@ stage it reached; training resumes from its last checkpoint):
   landmark_net  train the landmark HRNet on the other folds; landmarks of the held-out
                 fold, from crops around the detector's boxes (checked by the net itself
                 with detector.box_candidates > 1)
-
-With ``train.ensemble: n`` (``detector.train.ensemble``) a stage trains n nets, seeded
-train.seed, train.seed + 1, ..., one after the other into ``landmark_net``,
-``landmark_net_member1``, ... (``detector``, ...), and predicts with their maps averaged.
   init          RANSAC PnP on the predicted landmarks
   refine        SA-LMPE over the whole fold in one batched call
   score         metrics_scores.json: the paper's Table 1 before and after SA-LMPE
   report        report.md and its figures
+
+With ``train.ensemble: n`` (``detector.train.ensemble``) a stage trains n nets, seeded
+train.seed, train.seed + 1, ..., one after the other into ``landmark_net``,
+``landmark_net_member1``, ... (``detector``, ...), and predicts with their maps averaged.
 
 ``--fold all`` runs every fold into ``<out>/fold<k>`` and aggregates them in ``<out>``.
 The last stdout line is the fold's (or the aggregate's) metrics as JSON.
@@ -281,7 +281,6 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
         box_confidence = f["candidate_confidence"] if "candidate_confidence" in f else None
         windows = f["candidate_window"] if "candidate_window" in f else None
     nets = trained() if trained is not None else train_landmark_net(cfg, ds, points, truth, train_idx, run_dir, progress)
-    variables = nets.variables
     checked = {}
     det = cfg.detector  # its box settings are runtime ones: a resumed run may have changed them
     if box_candidates is not None and det.n_boxes > 1:
@@ -291,7 +290,7 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
         if len(columns) < det.n_boxes:
             _log.warning("detector.box_candidates and test_windows ask for %d boxes per image; the detector stage "
                          "stored %d of them: checking those", det.n_boxes, len(columns))
-        held_boxes, choice, scores = choose_boxes(ds, points, cfg, truth, variables, held,
+        held_boxes, choice, scores = choose_boxes(ds, points, cfg, truth, nets.variables, held,
                                                   box_candidates[:, columns], nets.ensemble, progress=progress,
                                                   candidate_confidence=box_confidence[:, columns])
         checked = {"box_choice": choice, "box_scores": scores}
@@ -301,7 +300,7 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
     boxes = np.array(truth.boxes, copy=True)
     boxes[held] = np.where(box_valid[:, None], held_boxes, truth.boxes[held])
     candidates = cfg.heatmaps.points_per_landmark > 1
-    uv, conf, valid = predict_landmarks(ds, points, cfg, truth, variables, held, boxes, nets.ensemble,
+    uv, conf, valid = predict_landmarks(ds, points, cfg, truth, nets.variables, held, boxes, nets.ensemble,
                                         candidates=candidates, progress=progress)
     valid &= box_valid
     # uv / confidence: the decoder's point per landmark; with candidates, all of them too.
