@@ -117,6 +117,21 @@ def test_an_image_is_refined_as_if_alone_in_its_batch(noisy):
                 np.testing.assert_array_equal(value[row], getattr(res, name)[b], err_msg=name)
 
 
+def test_the_one_scan_path_refines_as_the_split_one(noisy):
+    """The unrolled adjoint's forward pass (every round in one scan, the last polished under a
+    cond on the round index: the schedule tuning's path) gives the implicit path's poses and
+    masks at the defaults. Its derivative is checked with pytest -m slow
+    (test_smooth_mask_under_the_implicit_adjoint)."""
+    fold, q0, t0, res = noisy
+    one_scan = run(fold["points2d"], q0, t0, fold["confidence"], config=dataclasses.replace(CFG, adjoint="unrolled"))
+    np.testing.assert_array_equal(one_scan.inliers, res.inliers)
+    np.testing.assert_array_equal(one_scan.round_inliers, res.round_inliers)
+    assert one_scan.lm_converged.all() and res.lm_converged.all()
+    np.testing.assert_allclose(one_scan.q, res.q, atol=1e-9)
+    np.testing.assert_allclose(one_scan.t, res.t, rtol=1e-9)
+    assert not np.allclose(one_scan.q, q0, atol=1e-6)  # the refinement moved the poses
+
+
 def test_degenerate_images_are_flagged_and_do_not_affect_the_batch(noisy):
     fold, q0, t0, res = noisy
     z, q_init, t_init = fold["points2d"].copy(), q0.copy(), t0.copy()
@@ -314,7 +329,8 @@ def value_and_grad(mode, grad_problem):
 
 # The unrolled mode's check takes ~40 s alone here (most of it compiling): it and
 # test_pose_lmpe's unrolled LMPE gradient check (~25 s) are marked slow (pytest -m slow);
-# the tuned-schedule gradient (test_ablate_pose) goes through the unrolled adjoint by default.
+# the tuned-schedule gradient (test_ablate_pose) goes through the unrolled adjoint by default
+# (without polish), test_the_one_scan_path_refines_as_the_split_one through its forward pass.
 # points2d covers the implicit adjoint at the defaults in the default run; the shared inputs
 # (each a separate compilation of the whole derivative) run with pytest -m slow.
 SLOW = pytest.mark.slow
@@ -366,7 +382,7 @@ def test_gradients_match_finite_differences_at_the_defaults(grad_problem, mode, 
         np.testing.assert_allclose(analytic, fd, rtol=1e-4, err_msg=name)
 
 
-@pytest.mark.slow  # the one-scan-with-a-cond path runs by default through the unrolled tuning gradient
+@pytest.mark.slow  # the one-scan-with-a-cond path's forward pass runs by default (test_the_one_scan_path_...)
 def test_smooth_mask_under_the_implicit_adjoint(grad_problem):
     """With the smooth mask every round carries a derivative (one scan, the last round
     polished under a cond): the implicit adjoint's gradient with respect to the landmarks is

@@ -395,6 +395,10 @@ def solve_round(
     y0 = jnp.concatenate([jnp.zeros(3, t0.dtype), t0])
     args = (problem, R0, a)
     polished_ok = jnp.asarray(False)
+    if config.polish_steps == 0:
+        # Nothing to polish, and no cond: a derivative linearises both of its branches (the
+        # schedule tuning's gradient without polish: 58 -> 21 s of tracing).
+        polished = False
     if polished is True:
         y0, polished_ok = polish(y0, args, config)
     elif polished is not False:
