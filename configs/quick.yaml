@@ -121,10 +121,14 @@ train:
   # 2.27 / 2.12 px, mean S after SA-LMPE 0.273 / 0.265, against 2.43 / 2.31 px and 0.315 /
   # 0.293 with 10 epochs and the 64-channel stem; 27.9 / 29.5 min against 24.4-25.2 (quiet
   # folds 3 and 4). (docs/results.md: "2026-12-17 05:25" and "06:15")
-  epochs: 12
+  # 16 epochs against 12, each fold's detector: fold 1 / fold 2, landmark median 1.84 -> 1.66
+  # / 1.78 -> 1.60 px, mean S after SA-LMPE 0.1558 -> 0.1420 / 0.1618 -> 0.1559, flips 44 ->
+  # 39 / 48 -> 42, S_T > 1 1 -> 1 / 1 -> 3; 2000 more steps (~12 minutes a fold here).
+  # (docs/results.md: "2026-12-24 02:10" and "07:20")
+  epochs: 16
   batch_size: 8  # twice the updates per epoch of batch 16
   lr: 0.002
-  lr_step_epochs: [9.35, 11.05]  # at 78% and 92% of the run, as before
+  lr_step_epochs: [12.47, 14.73]  # at 78% and 92% of the run, as before
   checkpoint_every: 400
   workers: 2
   prefetch: 4
