@@ -123,7 +123,8 @@ train:
   # folds 3 and 4). (docs/results.md: "2026-12-17 05:25" and "06:15")
   # 16 epochs against 12, each fold's detector: fold 1 / fold 2, landmark median 1.84 -> 1.66
   # / 1.78 -> 1.60 px, mean S after SA-LMPE 0.1558 -> 0.1420 / 0.1618 -> 0.1559, flips 44 ->
-  # 39 / 48 -> 42, S_T > 1 1 -> 1 / 1 -> 3; 2000 more steps (~12 minutes a fold here).
+  # 39 / 48 -> 42, S_T > 1 1 -> 1 / 1 -> 3; 2000 more steps (~11-12 minutes a fold here, from
+  # the step rate: not timed on a quiet machine).
   # (docs/results.md: "2026-12-24 02:10" and "07:20")
   epochs: 16
   batch_size: 8  # twice the updates per epoch of batch 16

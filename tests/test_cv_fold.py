@@ -223,7 +223,7 @@ BESIDE_THEN_ALONE = textwrap.dedent(
 )
 
 
-# Slow (~30 s): both paths it compares run by default, the thread beside the detector in
+# Slow (~65 s alone): both paths it compares run by default, the thread beside the detector in
 # killed_then_resumed, the nets one after the other in test_distributed's two-process run.
 @pytest.mark.slow
 def test_the_net_trained_beside_the_detector_is_the_one_trained_alone(killed_then_resumed, tmp_path):
