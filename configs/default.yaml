@@ -114,6 +114,8 @@ detector:
     bn_stats_images: 0
     # detectors trained with seeds seed, seed + 1, ...; their maps averaged at prediction
     ensemble: 1
+    # predict with a moving average of the weights, this decay per step; 0: the last step's
+    ema_decay: 0.0
   input_size: 512
   input_height: null
   loss: mse
@@ -162,6 +164,9 @@ train:
   bn_stats_images: 0
   # nets trained with seeds seed, seed + 1, ...; their heatmaps averaged at prediction
   ensemble: 1
+  # predict with a moving average of the weights and BN statistics, this decay per step
+  # (~1 / (1 - decay) steps averaged); 0: the last step's (the paper's)
+  ema_decay: 0.0
 pose:
   conf_threshold: 0.23
   ransac_reproj_px: 3.0

@@ -49,17 +49,21 @@ def pytest_sessionfinish(session, exitstatus):
 _use_stored = conv.use_stored
 
 
-@pytest.fixture(autouse=True)
-def _tiny_nets_fuse_block_outputs(request, monkeypatch):
+@pytest.fixture(autouse=True, scope="module")
+def _tiny_nets_fuse_block_outputs(request):
     """In-process tests run ``model.block_outputs: auto`` as XLA's fusion: the stored outputs'
     loops add compile time to every tiny net and gain nothing at these sizes (the whole suite
     294 s stored against 267 s fused, back to back, 2 cores). tests/test_models_conv.py checks
     the stored path itself against the fused one (values, gradients, batch statistics), and
     the tests that run commands in subprocesses (test_distributed, ...) run the real default.
-    An unknown mode is still an error."""
+    An unknown mode is still an error. Module-scoped, so that it is in place before the
+    modules' own fixtures train their nets (an autouse fixture comes first in its scope)."""
     if request.module.__name__.endswith("test_models_conv"):
+        yield
         return
-    monkeypatch.setattr(conv, "use_stored", lambda mode: _use_stored(mode) and mode == "stored")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(conv, "use_stored", lambda mode: _use_stored(mode) and mode == "stored")
+        yield
 
 
 # The files that take longest (docs/results.md, "2026-12-17 18:50"), longest first. xdist's

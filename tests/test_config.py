@@ -127,6 +127,8 @@ def test_heatmap_counts_from_python_are_integers(field, value):
     (Config, ["detector.radius=0"], "detector.radius must be an integer >= 1"),
     (Config, ["train.bn_stats_images=-8"], "bn_stats_images must be an integer >= 0"),
     (Config, ["train.ensemble=0"], "ensemble must be an integer >= 1"),
+    (Config, ["train.ema_decay=1.0"], r"ema_decay must be in \[0, 1\) \(0: no moving average\), got 1.0"),
+    (Config, ["detector.train.ema_decay=-0.1"], r"ema_decay must be in \[0, 1\)"),
     (Config, ["detector.train.ensemble=-1"], "ensemble must be an integer >= 1"),
     (Config, ["pose.box_fallback_iou=1.5"], r"pose.box_fallback_iou must be in \[0, 1\]"),
     (Config, ["detector.train.bn_stats_images=4"], "bn_stats_images = 4 holds no batch of batch_size = 16"),

@@ -1,4 +1,5 @@
-"""Training: resume after a kill, NaN stop, config mismatch, metrics, overfitting, ensemble."""
+"""Training: resume after a kill, NaN stop, config mismatch, metrics, overfitting, ensemble,
+the weights' moving average."""
 
 import dataclasses
 import json
@@ -7,6 +8,7 @@ import shutil
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from jaxpose.config import Config, DataConfig, config_to_dict
@@ -22,7 +24,7 @@ from jaxpose.train.loader import Loader
 from jaxpose.data.crops import colour_jitter
 from jaxpose.train.loop import PRECISE_BN_FILE, TrainingDiverged, precise_batch_stats, train
 from jaxpose.train.sharding import batch_mesh
-from jaxpose.train.state import lr_schedule
+from jaxpose.train.state import TrainState, lr_schedule
 from jaxpose.train.tasks import ground_truth, landmark_task, predict_all, to_input
 
 TINY = ModelConfig(width=8, stage1_planes=8, stage1_blocks=1, stage_modules=(1, 1), stage_blocks=(1, 1), head="quarter")
@@ -84,6 +86,56 @@ def test_resume_after_kill_equals_uninterrupted(tiny, uninterrupted, tmp_path):
     assert _same(resumed.params, reference.params) and _same(resumed.batch_stats, reference.batch_stats)
     assert _same(resumed.opt_state, reference.opt_state)
     assert not _same(resumed.params, init_variables(task.model, (1, 64, 64, 1), 0)["params"])
+
+
+@pytest.mark.parametrize("decay", [0.5, 0.999])
+def test_the_moving_average_follows_its_recurrence(decay):
+    """d_t = min(decay, (1 + t) / (10 + t)) after update t; average <- d_t average + (1 - d_t) latest,
+    for the parameters and the BN statistics, in their own dtype."""
+    variables = {"params": {"w": jnp.array([1.0, -2.0], jnp.float32)}, "batch_stats": {"mean": jnp.zeros(2, jnp.float32)}}
+    state = TrainState.create(None, variables, optax.sgd(0.1), ema_decay=decay)
+    step = jax.jit(lambda s, g, bs: s.apply_gradients(g, bs).with_average_updated())
+    w, mean = np.array([1.0, -2.0]), np.zeros(2)
+    avg_w, avg_mean = w.copy(), mean.copy()
+    for t in range(1, 6):
+        grad, stats = np.array([0.5, t]), np.array([t, -t], float)
+        state = step(state, {"w": jnp.asarray(grad, jnp.float32)}, {"mean": jnp.asarray(stats, jnp.float32)})
+        w, mean = w - 0.1 * grad, stats
+        d = min(decay, (1 + t) / (10 + t))
+        avg_w, avg_mean = d * avg_w + (1 - d) * w, d * avg_mean + (1 - d) * mean
+    np.testing.assert_allclose(state.ema["params"]["w"], avg_w, rtol=1e-6)
+    np.testing.assert_allclose(state.ema["batch_stats"]["mean"], avg_mean, rtol=1e-6)
+    np.testing.assert_allclose(state.params["w"], w, rtol=1e-6)  # the training weights are the optimiser's
+    assert state.ema["params"]["w"].dtype == jnp.float32
+    assert state.variables is state.ema and set(state.checkpoint_tree()) == {"step", "params", "batch_stats", "opt_state", "ema"}
+    off = TrainState.create(None, variables, optax.sgd(0.1))
+    assert off.ema is None and "ema" not in off.checkpoint_tree() and off.variables["params"] is off.params
+
+
+def test_the_moving_average_changes_no_training_step_resumes_and_takes_precise_bn(tiny, uninterrupted, tmp_path):
+    cfg, _, task, train_idx, _ = tiny
+    _, reference = uninterrupted
+    run = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, ema_decay=0.5, bn_stats_images=8))
+
+    def kill_at_3(step):
+        if step == 3:
+            raise Kill
+
+    whole = train(task, run.train, train_idx, tmp_path / "a", config=config_to_dict(run), progress=False)
+    assert _same(whole.params, reference.params) and _same(whole.batch_stats, reference.batch_stats)
+    assert whole.variables is whole.ema and not _same(whole.ema["params"], whole.params)
+    # Precise BN gives the statistics of the averaged weights, to the average.
+    batches = Loader(task.sample, train_idx, 4, cfg.train.seed).iterate(5, 7)
+    averaged = whole.replace(params=whole.ema["params"])
+    expected = precise_batch_stats(averaged, batches, cfg.train.augment, batch_mesh(), jax.random.key(cfg.train.seed))
+    assert jax.tree.all(jax.tree.map(lambda a, b: np.allclose(a, b, rtol=1e-5, atol=1e-7), whole.ema["batch_stats"], expected))
+    with pytest.raises(Kill):
+        train(task, run.train, train_idx, tmp_path / "b", config=config_to_dict(run), progress=False, on_step=kill_at_3)
+    resumed = train(task, run.train, train_idx, tmp_path / "b", config=config_to_dict(run), resume=True, progress=False)
+    assert _same(resumed.ema, whole.ema) and _same(resumed.params, whole.params)
+    # A run without the average cannot continue one with it (nor the other way round).
+    with pytest.raises(JaxposeInputError, match=r"train\.ema_decay: checkpoint has 0\.5, this run has 0\.0"):
+        train(task, cfg.train, train_idx, tmp_path / "b", config=config_to_dict(cfg), resume=True, progress=False)
 
 
 def test_existing_run_needs_resume_and_the_same_config(tiny, uninterrupted):

@@ -231,10 +231,17 @@ class TrainConfig:
     # the detector's maps) averaged at prediction, as the paper averages its fold models (not in
     # the paper for one fold). Each costs one more training and one more forward pass per crop.
     ensemble: int = 1
+    # The net predicts with an exponential moving average of its weights and BN statistics,
+    # updated after every step with this decay (at most (1 + t) / (10 + t) at step t); it
+    # averages over ~1 / (1 - decay) steps. 0: the last step's weights (the paper's). The
+    # checkpoints hold the average beside the training weights.
+    ema_decay: float = 0.0
 
     def __post_init__(self):
         # The name alone: this section is ``train`` or ``detector.train``.
         check_count("bn_stats_images", self.bn_stats_images, 0)
+        if not (isinstance(self.ema_decay, (int, float)) and 0 <= self.ema_decay < 1):
+            raise JaxposeInputError(f"ema_decay must be in [0, 1) (0: no moving average), got {self.ema_decay!r}")
         check_count("ensemble", self.ensemble, 1)
         if 0 < self.bn_stats_images < self.batch_size:
             raise JaxposeInputError(

@@ -79,6 +79,13 @@ def _train_step(loss_of: Callable, augment: AugmentConfig, mesh) -> Callable:
     return jax.jit(step, in_shardings=(repl, batch_sharding(mesh), repl), out_shardings=(repl, repl))
 
 
+@functools.lru_cache(maxsize=16)
+def _average_step(mesh) -> Callable:
+    """jit(state) -> state with its moving average updated (train.ema_decay), a program of its own."""
+    repl = replicated(mesh)
+    return jax.jit(TrainState.with_average_updated, in_shardings=(repl,), out_shardings=repl)
+
+
 def precise_batch_stats(state: TrainState, batches: Iterable[Batch], augment: AugmentConfig, mesh, key: jax.Array):
     """Each BatchNorm's statistics as the mean over ``batches`` of the batch statistics a
     train-mode pass computes ("precise BN"; the batches' augmentation as in training)."""
@@ -101,7 +108,7 @@ def _batch_stats(augment: AugmentConfig, mesh) -> Callable:
         # From zero running statistics flax's update, momentum x running + (1 - momentum) x
         # batch, leaves (1 - momentum) x the batch's own statistics.
         zeros = jax.tree.map(jnp.zeros_like, state.batch_stats)
-        variables = {"params": state.params, "batch_stats": zeros}
+        variables = {"params": state.variables["params"], "batch_stats": zeros}  # the moving average's, if kept
         _, updates = state.apply_fn(variables, images, train=True, mutable=["batch_stats"])
         return jax.tree.map(lambda s: s / (1 - BN_MOMENTUM), updates["batch_stats"])
 
@@ -119,12 +126,12 @@ def _with_precise_batch_stats(
     local = to_local(state)
     # The parameters' sum tells a retrained net in the same folder from the one the file is of.
     meta = {"step": int(local.step), "batches": n_batches, "batch_size": cfg.batch_size,
-            "params_sum": float(sum(np.asarray(x, np.float64).sum() for x in jax.tree.leaves(local.params)))}
+            "params_sum": float(sum(np.asarray(x, np.float64).sum() for x in jax.tree.leaves(local.variables["params"])))}
     if path.exists():
         saved = serialization.msgpack_restore(path.read_bytes())
         if saved.get("meta") == meta:
             stats = serialization.from_state_dict(local.batch_stats, saved["batch_stats"])
-            return state.replace(batch_stats=put_replicated(stats, mesh))
+            return state.with_predicting_batch_stats(put_replicated(stats, mesh))
         logger.info("%s: %s holds BN statistics of other parameters or settings: recomputing them", task.name, path)
     t0 = time.perf_counter()
     stats = precise_batch_stats(state, loader.iterate(total, total + n_batches), cfg.augment, mesh, key)
@@ -134,12 +141,12 @@ def _with_precise_batch_stats(
         tree = {"meta": meta, "batch_stats": serialization.to_state_dict(to_local(stats))}
         blob = serialization.msgpack_serialize(tree)
         atomic_write(path, lambda p: p.write_bytes(blob))
-    return state.replace(batch_stats=stats)
+    return state.with_predicting_batch_stats(stats)
 
 
 def initial_state(task: Task, cfg: TrainConfig, steps_per_epoch: int) -> TrainState:
     variables = init_variables(task.model, (1, task.window[1], task.window[0], 1), cfg.seed, task.init)
-    return TrainState.create(task.model.apply, variables, make_optimizer(cfg, steps_per_epoch))
+    return TrainState.create(task.model.apply, variables, make_optimizer(cfg, steps_per_epoch), cfg.ema_decay)
 
 
 def train(
@@ -186,6 +193,7 @@ def train(
             tree, _ = ckpt.restore(state.checkpoint_tree(), config)
             state = state.with_checkpoint_tree(put_replicated(tree, mesh))
         step_fn = make_train_step(task, cfg.augment, mesh)
+        average_fn = _average_step(mesh) if state.ema is not None else None
         key = put_replicated(jax.random.key(cfg.seed), mesh)
         metrics = _MetricsLog(out_dir / "metrics.jsonl", task.name)
         start = int(state.step)
@@ -194,6 +202,8 @@ def train(
         for batch in loader.iterate(start, total):
             t0, compiled_before = time.perf_counter(), compiles.in_this_thread()
             new_state, loss = step_fn(state, put_batch(batch.arrays, mesh), key)
+            if average_fn is not None:
+                new_state = average_fn(new_state)
             loss = float(loss)  # waits for the step: the time is the step's alone
             step_seconds = time.perf_counter() - t0
             if batch.step > start and compiles.in_this_thread() > compiled_before:

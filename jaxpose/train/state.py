@@ -1,4 +1,5 @@
-"""The training state (params, BN statistics, optimiser state, step) and the optimiser."""
+"""The training state (params, BN statistics, optimiser state, step, and optionally a moving
+average of the weights) and the optimiser."""
 
 from __future__ import annotations
 
@@ -20,24 +21,36 @@ class TrainState(struct.PyTreeNode):
     opt_state: Any
     apply_fn: Callable = struct.field(pytree_node=False)
     tx: optax.GradientTransformation = struct.field(pytree_node=False)
+    # {"params", "batch_stats"} averaged over the steps (train.ema_decay), or None.
+    ema: Any = None
+    ema_decay: float = struct.field(pytree_node=False, default=0.0)
 
     @classmethod
-    def create(cls, apply_fn: Callable, variables: dict, tx: optax.GradientTransformation) -> "TrainState":
+    def create(
+        cls, apply_fn: Callable, variables: dict, tx: optax.GradientTransformation, ema_decay: float = 0.0
+    ) -> "TrainState":
         params = variables["params"]
+        batch_stats = variables.get("batch_stats", {})
         return cls(
             step=jnp.zeros((), jnp.int32),
             params=params,
-            batch_stats=variables.get("batch_stats", {}),
+            batch_stats=batch_stats,
             opt_state=tx.init(params),
             apply_fn=apply_fn,
             tx=tx,
+            ema={"params": params, "batch_stats": batch_stats} if ema_decay else None,
+            ema_decay=ema_decay,
         )
 
     @property
     def variables(self) -> dict:
+        """The variables the net predicts with: the moving average where the run keeps one."""
+        if self.ema is not None:
+            return self.ema
         return {"params": self.params, "batch_stats": self.batch_stats}
 
     def apply_gradients(self, grads: Any, batch_stats: Any) -> "TrainState":
+        """One optimiser step; the moving average is left to ``with_average_updated``."""
         updates, opt_state = self.tx.update(grads, self.opt_state, self.params)
         return self.replace(
             step=self.step + 1,
@@ -46,12 +59,44 @@ class TrainState(struct.PyTreeNode):
             opt_state=opt_state,
         )
 
+    def with_average_updated(self) -> "TrainState":
+        """The moving average moved toward this step's weights (itself without an average). The
+        training loop jits this apart from the step: inside it XLA would fuse the two and round
+        the training weights differently from a run without the average."""
+        if self.ema is None:
+            return self
+        latest = {"params": self.params, "batch_stats": self.batch_stats}
+        return self.replace(ema=ema_update(self.ema, latest, self.ema_decay, self.step))
+
+    def with_predicting_batch_stats(self, batch_stats: Any) -> "TrainState":
+        """These BN statistics for the variables the net predicts with (precise BN)."""
+        if self.ema is not None:
+            return self.replace(ema={**self.ema, "batch_stats": batch_stats})
+        return self.replace(batch_stats=batch_stats)
+
     def checkpoint_tree(self) -> dict:
-        """What is saved: everything but the functions."""
-        return {"step": self.step, "params": self.params, "batch_stats": self.batch_stats, "opt_state": self.opt_state}
+        """What is saved: everything but the functions (the average only where it is kept, so a
+        run without one saves the tree it always did)."""
+        tree = {"step": self.step, "params": self.params, "batch_stats": self.batch_stats, "opt_state": self.opt_state}
+        if self.ema is not None:
+            tree["ema"] = self.ema
+        return tree
 
     def with_checkpoint_tree(self, tree: dict) -> "TrainState":
         return self.replace(**tree)
+
+
+def ema_decay_at(decay: float, step: jax.Array) -> jax.Array:
+    """The average's decay after ``step`` updates: ``decay``, but at most (1 + step) / (10 +
+    step), so the first steps do not leave the initial weights in it for ~1 / (1 - decay) steps."""
+    step = jnp.asarray(step, jnp.float32)
+    return jnp.minimum(jnp.float32(decay), (1 + step) / (10 + step))
+
+
+def ema_update(average: Any, latest: Any, decay: float, step: jax.Array) -> Any:
+    """``average`` moved toward ``latest``: d average + (1 - d) latest, d = ema_decay_at(step)."""
+    d = ema_decay_at(decay, step)
+    return jax.tree.map(lambda a, x: (d * a + (1 - d) * x).astype(a.dtype), average, latest)
 
 
 def _boundaries(cfg: TrainConfig, steps_per_epoch: int) -> tuple[int, ...]:
