@@ -24,7 +24,7 @@ from jaxpose.train.loader import Loader
 from jaxpose.data.crops import colour_jitter
 from jaxpose.train.loop import PRECISE_BN_FILE, TrainingDiverged, precise_batch_stats, train
 from jaxpose.train.sharding import batch_mesh
-from jaxpose.train.state import TrainState, lr_schedule
+from jaxpose.train.state import TrainState, ema_update, lr_schedule
 from jaxpose.train.tasks import ground_truth, landmark_task, predict_all, to_input
 
 TINY = ModelConfig(width=8, stage1_planes=8, stage1_blocks=1, stage_modules=(1, 1), stage_blocks=(1, 1), head="quarter")
@@ -94,7 +94,11 @@ def test_the_moving_average_follows_its_recurrence(decay):
     for the parameters and the BN statistics, in their own dtype."""
     variables = {"params": {"w": jnp.array([1.0, -2.0], jnp.float32)}, "batch_stats": {"mean": jnp.zeros(2, jnp.float32)}}
     state = TrainState.create(None, variables, optax.sgd(0.1), ema_decay=decay)
-    step = jax.jit(lambda s, g, bs: s.apply_gradients(g, bs).with_average_updated())
+    @jax.jit
+    def step(s, g, bs):  # as the training loop does it
+        s = s.apply_gradients(g, bs)
+        return s.replace(ema=ema_update(s.ema, {"params": s.params, "batch_stats": s.batch_stats}, decay, s.step))
+
     w, mean = np.array([1.0, -2.0]), np.zeros(2)
     avg_w, avg_mean = w.copy(), mean.copy()
     for t in range(1, 6):

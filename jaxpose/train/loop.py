@@ -41,7 +41,7 @@ from jaxpose.train.sharding import (
     replicated,
     to_local,
 )
-from jaxpose.train.state import TrainState, lr_schedule, make_optimizer
+from jaxpose.train.state import TrainState, ema_update, lr_schedule, make_optimizer
 from jaxpose.train.tasks import Task, to_input
 
 logger = logging.getLogger(__name__)
@@ -80,10 +80,15 @@ def _train_step(loss_of: Callable, augment: AugmentConfig, mesh) -> Callable:
 
 
 @functools.lru_cache(maxsize=16)
-def _average_step(mesh) -> Callable:
-    """jit(state) -> state with its moving average updated (train.ema_decay), a program of its own."""
+def _average_step(decay: float, mesh) -> Callable:
+    """jit(average, latest, step) -> the moving average moved toward ``latest`` (train.ema_decay):
+    the average alone in and out, not the whole state (which XLA would copy: 25 against 9 ms
+    a step for the quick landmark net's 1.46 M parameters)."""
+    def update(average, latest, step):
+        return ema_update(average, latest, decay, step)
+
     repl = replicated(mesh)
-    return jax.jit(TrainState.with_average_updated, in_shardings=(repl,), out_shardings=repl)
+    return jax.jit(update, in_shardings=repl, out_shardings=repl)
 
 
 def precise_batch_stats(state: TrainState, batches: Iterable[Batch], augment: AugmentConfig, mesh, key: jax.Array):
@@ -193,7 +198,7 @@ def train(
             tree, _ = ckpt.restore(state.checkpoint_tree(), config)
             state = state.with_checkpoint_tree(put_replicated(tree, mesh))
         step_fn = make_train_step(task, cfg.augment, mesh)
-        average_fn = _average_step(mesh) if state.ema is not None else None
+        average_fn = _average_step(cfg.ema_decay, mesh) if state.ema is not None else None
         key = put_replicated(jax.random.key(cfg.seed), mesh)
         metrics = _MetricsLog(out_dir / "metrics.jsonl", task.name)
         start = int(state.step)
@@ -203,7 +208,8 @@ def train(
             t0, compiled_before = time.perf_counter(), compiles.in_this_thread()
             new_state, loss = step_fn(state, put_batch(batch.arrays, mesh), key)
             if average_fn is not None:
-                new_state = average_fn(new_state)
+                latest = {"params": new_state.params, "batch_stats": new_state.batch_stats}
+                new_state = new_state.replace(ema=average_fn(new_state.ema, latest, new_state.step))
             loss = float(loss)  # waits for the step: the time is the step's alone
             step_seconds = time.perf_counter() - t0
             if batch.step > start and compiles.in_this_thread() > compiled_before:

@@ -50,7 +50,9 @@ class TrainState(struct.PyTreeNode):
         return {"params": self.params, "batch_stats": self.batch_stats}
 
     def apply_gradients(self, grads: Any, batch_stats: Any) -> "TrainState":
-        """One optimiser step; the moving average is left to ``with_average_updated``."""
+        """One optimiser step. The moving average is moved by the training loop, in a program
+        of its own (``ema_update``): inside the step XLA could fuse the two and round the
+        training weights otherwise than a run without the average."""
         updates, opt_state = self.tx.update(grads, self.opt_state, self.params)
         return self.replace(
             step=self.step + 1,
@@ -58,15 +60,6 @@ class TrainState(struct.PyTreeNode):
             batch_stats=batch_stats,
             opt_state=opt_state,
         )
-
-    def with_average_updated(self) -> "TrainState":
-        """The moving average moved toward this step's weights (itself without an average). The
-        training loop jits this apart from the step: inside it XLA would fuse the two and round
-        the training weights differently from a run without the average."""
-        if self.ema is None:
-            return self
-        latest = {"params": self.params, "batch_stats": self.batch_stats}
-        return self.replace(ema=ema_update(self.ema, latest, self.ema_decay, self.step))
 
     def with_predicting_batch_stats(self, batch_stats: Any) -> "TrainState":
         """These BN statistics for the variables the net predicts with (precise BN)."""
