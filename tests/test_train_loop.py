@@ -137,7 +137,7 @@ def test_the_moving_average_changes_no_training_step_resumes_and_takes_precise_b
         train(task, run.train, train_idx, tmp_path / "b", config=config_to_dict(run), progress=False, on_step=kill_at_3)
     resumed = train(task, run.train, train_idx, tmp_path / "b", config=config_to_dict(run), resume=True, progress=False)
     assert _same(resumed.ema, whole.ema) and _same(resumed.params, whole.params)
-    # A run without the average cannot continue one with it (nor the other way round).
+    # A run without the average cannot continue one with it: the decay is checked with the config.
     with pytest.raises(JaxposeInputError, match=r"train\.ema_decay: checkpoint has 0\.5, this run has 0\.0"):
         train(task, cfg.train, train_idx, tmp_path / "b", config=config_to_dict(cfg), resume=True, progress=False)
 

@@ -21,9 +21,9 @@ class TrainState(struct.PyTreeNode):
     opt_state: Any
     apply_fn: Callable = struct.field(pytree_node=False)
     tx: optax.GradientTransformation = struct.field(pytree_node=False)
-    # {"params", "batch_stats"} averaged over the steps (train.ema_decay), or None.
+    # {"params", "batch_stats"} averaged over the steps (train.ema_decay; the training loop
+    # moves it), or None.
     ema: Any = None
-    ema_decay: float = struct.field(pytree_node=False, default=0.0)
 
     @classmethod
     def create(
@@ -39,7 +39,6 @@ class TrainState(struct.PyTreeNode):
             apply_fn=apply_fn,
             tx=tx,
             ema={"params": params, "batch_stats": batch_stats} if ema_decay else None,
-            ema_decay=ema_decay,
         )
 
     @property
