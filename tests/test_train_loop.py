@@ -125,7 +125,8 @@ def test_the_moving_average_changes_no_training_step_resumes_and_takes_precise_b
         if step == 3:
             raise Kill
 
-    whole = train(task, run.train, train_idx, tmp_path / "a", config=config_to_dict(run), progress=False)
+    once = dataclasses.replace(run.train, checkpoint_every=1000)  # the last step's checkpoint alone
+    whole = train(task, once, train_idx, tmp_path / "a", config=config_to_dict(run), progress=False)
     assert _same(whole.params, reference.params) and _same(whole.batch_stats, reference.batch_stats)
     assert whole.variables is whole.ema and not _same(whole.ema["params"], whole.params)
     # Precise BN gives the statistics of the averaged weights, to the average.

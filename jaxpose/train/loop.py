@@ -206,12 +206,13 @@ def train(
         bar = tqdm(total=total, initial=start, desc=task.name, disable=not (progress and is_writer()), unit="step")
         for batch in loader.iterate(start, total):
             t0, compiled_before = time.perf_counter(), compiles.in_this_thread()
-            new_state, loss = step_fn(state, put_batch(batch.arrays, mesh), key)
+            # The step never sees the moving average: one program with or without it.
+            new_state, loss = step_fn(state.replace(ema=None), put_batch(batch.arrays, mesh), key)
             loss = float(loss)  # waits for the step: the time is the step's alone
             step_seconds = time.perf_counter() - t0
             if average_fn is not None:  # ~9 ms a step for the quick landmark net, not in step_seconds
                 latest = {"params": new_state.params, "batch_stats": new_state.batch_stats}
-                new_state = new_state.replace(ema=average_fn(new_state.ema, latest, new_state.step))
+                new_state = new_state.replace(ema=average_fn(state.ema, latest, new_state.step))
             if batch.step > start and compiles.in_this_thread() > compiled_before:
                 # Only the first step should compile; a later one means shapes or dtypes changed.
                 logger.warning("%s: the train step recompiled at step %d (%.1f s)", task.name, batch.step + 1, step_seconds)
