@@ -209,12 +209,15 @@ detector:
   train:
     seed: 0
     fold: 1
-    # 3 epochs of 4000 images (12,000 samples, as 16 of 800 before): IoU 0.678 / 0.722 on fold 1
-    # (0.672 / 0.738 before). (docs/results.md: "2026-12-16 17:50 — more data, ...")
-    epochs: 3
+    # 6 epochs of 4000 images (24,000 samples) against 3, the same 16-epoch landmark nets: folds
+    # 1 / 2, top-box IoU 0.701 -> 0.749 / 0.695 -> 0.741 (under 0.5: 12.1% -> 8.1% / 10.0% ->
+    # 7.75%), mean S after SA-LMPE 0.1420 -> 0.1267 / 0.1559 -> 0.1483, S_T > 1 1 -> 1 / 3 -> 0;
+    # ~15 more minutes of detector training a fold here (ground-truth boxes would give 0.1177 on
+    # fold 1). (docs/results.md: "2026-12-24 13:15"; 3 epochs: "2026-12-16 17:50")
+    epochs: 6
     batch_size: 16
     lr: 0.002
-    lr_step_epochs: [2.45]
+    lr_step_epochs: [4.9]  # at 82% of the run, as at 3 epochs
     checkpoint_every: 200
     workers: 2
     prefetch: 4
