@@ -128,7 +128,7 @@ train:
   # (docs/results.md: "2026-12-24 02:10" and "07:20")
   # 24 epochs against 16, with the 6-epoch detector: fold 1 / fold 2, landmark median 1.64 ->
   # 1.43 / 1.61 -> 1.39 px, mean S after SA-LMPE 0.1267 -> 0.1066 / 0.1483 -> 0.1279, flips
-  # 37 -> 28 / 43 -> 32, S_T > 1 1 -> 1 / 0 -> 0; 4000 more steps (~23-35 minutes a fold here
+  # 37 -> 28 / 43 -> 32, S_T > 1 1 -> 1 / 0 -> 0; 4000 more steps (~22-33 minutes a fold here
   # at the 16-24 images/s the step ran at). The net does not over-fit: at 16 epochs it flipped
   # its own training images as often as held-out ones.
   # (docs/results.md: "2026-12-24 13:50", "15:15" and "17:10")
