@@ -131,7 +131,7 @@ train:
   # 37 -> 28 / 43 -> 32, S_T > 1 1 -> 1 / 0 -> 0; 4000 more steps (~22-33 minutes a fold here
   # at the 16-24 images/s the step ran at). The net does not over-fit: at 16 epochs it flipped
   # its own training images as often as held-out ones.
-  # (docs/results.md: "2026-12-24 13:50", "15:15" and "17:10")
+  # (docs/results.md: "2026-12-24 13:50", "15:15" and "17:05")
   epochs: 24
   batch_size: 8  # twice the updates per epoch of batch 16
   lr: 0.002
