@@ -22,7 +22,7 @@ from jaxpose.train.config import HeatmapConfig, ModelConfig, TrainConfig
 from jaxpose.train.ensemble import ensemble_heatmaps, stack_variables
 from jaxpose.train.loader import Loader
 from jaxpose.data.crops import colour_jitter
-from jaxpose.train.loop import PRECISE_BN_FILE, TrainingDiverged, precise_batch_stats, train
+from jaxpose.train.loop import PRECISE_BN_FILE, TrainingDiverged, _MetricsLog, precise_batch_stats, train
 from jaxpose.train.sharding import batch_mesh
 from jaxpose.train.state import TrainState, ema_update, lr_schedule
 from jaxpose.train.tasks import ground_truth, landmark_task, predict_all, to_input
@@ -78,14 +78,32 @@ def test_resume_after_kill_equals_uninterrupted(tiny, uninterrupted, tmp_path):
         if step == 3:
             raise Kill
 
+    every_step = dataclasses.replace(cfg.train, log_every=1)  # a record past the checkpoint
     with pytest.raises(Kill):
-        train(task, cfg.train, train_idx, tmp_path, config=config_to_dict(cfg), progress=False, on_step=kill_at_3)
+        train(task, every_step, train_idx, tmp_path, config=config_to_dict(cfg), progress=False, on_step=kill_at_3)
     assert Checkpoints(tmp_path / "checkpoints", 2, 2).latest_step() == 2
-    resumed = train(task, cfg.train, train_idx, tmp_path, config=config_to_dict(cfg), resume=True, progress=False)
+    with open(tmp_path / "metrics.jsonl", "a") as f:
+        f.write('{"task": "landm')  # killed in the middle of an append
+    resumed = train(task, every_step, train_idx, tmp_path, config=config_to_dict(cfg), resume=True, progress=False)
     assert int(resumed.step) == int(reference.step) == 5
     assert _same(resumed.params, reference.params) and _same(resumed.batch_stats, reference.batch_stats)
     assert _same(resumed.opt_state, reference.opt_state)
     assert not _same(resumed.params, init_variables(task.model, (1, 64, 64, 1), 0)["params"])
+    # One record per step (step 3's written once, by the resumed run), with the uninterrupted
+    # run's losses: its records (every 2 steps) average the same steps' losses.
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [1, 2, 3, 4, 5]
+    losses = [r["loss"] for r in records]
+    ref = [json.loads(line) for line in (uninterrupted[0] / "metrics.jsonl").read_text().splitlines()]
+    assert [(r["step"], r["loss"]) for r in ref] == [(2, np.mean(losses[:2])), (4, np.mean(losses[2:4])), (5, losses[4])]
+
+
+def test_a_metrics_log_with_a_broken_record_before_its_end_is_an_error(tmp_path):
+    log = tmp_path / "metrics.jsonl"
+    log.write_text('{"step": 1, "loss": 1.0}\nnot a record\n{"step": 2, "loss": 0.5}\n')
+    with pytest.raises(JaxposeInputError, match=r"metrics.jsonl: line 2 is not a metrics record"):
+        _MetricsLog(log, "landmarks", 2)
+    assert log.read_text().count("\n") == 3  # left as it was
 
 
 @pytest.mark.parametrize("decay", [0.5, 0.999])

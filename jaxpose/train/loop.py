@@ -200,8 +200,8 @@ def train(
         step_fn = make_train_step(task, cfg.augment, mesh)
         average_fn = _average_step(cfg.ema_decay, mesh) if state.ema is not None else None
         key = put_replicated(jax.random.key(cfg.seed), mesh)
-        metrics = _MetricsLog(out_dir / "metrics.jsonl", task.name)
         start = int(state.step)
+        metrics = _MetricsLog(out_dir / "metrics.jsonl", task.name, start)
         compiles = compilation.count_compilations()
         bar = tqdm(total=total, initial=start, desc=task.name, disable=not (progress and is_writer()), unit="step")
         for batch in loader.iterate(start, total):
@@ -246,16 +246,35 @@ def train(
         ckpt.close()
 
 
+def _records(path: Path) -> list[tuple[int, str]]:
+    """(step, line) of each line of a metrics log; a half-written last line (a kill during its
+    append) is dropped, any other unreadable line is an error naming the file and line."""
+    lines = path.read_text().splitlines()
+    records = []
+    for i, line in enumerate(lines):
+        try:
+            records.append((int(json.loads(line)["step"]), line))
+        except (ValueError, KeyError, TypeError):
+            if i < len(lines) - 1:
+                raise JaxposeInputError(f"{path}: line {i + 1} is not a metrics record: {line[:80]!r}") from None
+    return records
+
+
 def _meta(config: dict, step: int, steps_per_epoch: int) -> dict:
     epoch, batch = divmod(step, steps_per_epoch)
     return {"config": config, "data_position": {"step": step, "epoch": epoch, "batch_in_epoch": batch}}
 
 
 class _MetricsLog:
-    """Averages since the last record; one JSON line per record, appended (resumes continue)."""
+    """Averages since the last record; one JSON line per record, appended. A resumed run
+    continues the file from its checkpoint's step: the records a killed run wrote after that
+    step (steps it repeats now) are dropped first, so that every step has one record."""
 
-    def __init__(self, path: Path, task: str):
+    def __init__(self, path: Path, task: str, start: int):
         self.path, self.task = path, task
+        if is_writer() and path.exists():
+            kept = [line for step, line in _records(path) if step <= start]
+            atomic_write(path, lambda p: p.write_text("".join(line + "\n" for line in kept)))
         self.t0 = time.perf_counter()
         self.pending: list[dict] = []
 
