@@ -201,4 +201,3 @@ pose:
   valid_max_condition: 100000000.0
   valid_max_rms_px: 10.0
   box_fallback_iou: 0.0
-  turn_check_ratio: 0.0

@@ -71,7 +71,6 @@ from jaxpose.landmarks import landmark_boxes, read_annotations, read_landmarks
 from jaxpose.metrics import iou_report, pose_report
 from jaxpose.pose import Correspondences, ransac_pnp, salmpe
 from jaxpose.pose.box_fit import box_fallback
-from jaxpose.pose.turn_check import turn_check
 from jaxpose.pose.ransac import PnPInit
 from jaxpose.pose.depth_prior import box_depth_range
 from jaxpose.pose.sharded import pad_batch
@@ -359,13 +358,12 @@ REFINE_BATCH_MULTIPLE = 8
 
 
 def refined_poses(cfg: Config, camera, points: np.ndarray, init: PnPInit, conf: np.ndarray, depth: np.ndarray,
-                  uv: np.ndarray, load_image: Callable[[int], np.ndarray], skip: np.ndarray) -> dict[str, np.ndarray]:
-    """SA-LMPE's result as arrays, ``box_fitted`` and ``turn``: SA-LMPE on the landmarks RANSAC
-    chose (one candidate each; pose.refine_from_inliers: its consensus set) with their
-    confidences ``conf``, from its pose, within the depths ``depth`` the boxes allow; then the
-    invalid poses whose translation pose.box_fallback_iou takes from the box of the landmarks
-    ``uv`` (the decoder's point per landmark, (B, N, 2)); then pose.turn_check_ratio's quarter
-    turns, by the antennas in image j = ``load_image(j)`` (not read where ``skip``)."""
+                  uv: np.ndarray) -> dict[str, np.ndarray]:
+    """SA-LMPE's result as arrays, and ``box_fitted``: SA-LMPE on the landmarks RANSAC chose
+    (one candidate each; pose.refine_from_inliers: its consensus set) with their confidences
+    ``conf``, from its pose, within the depths ``depth`` the boxes allow; then the invalid
+    poses whose translation pose.box_fallback_iou takes from the box of the landmarks ``uv``
+    (the decoder's point per landmark, (B, N, 2))."""
     corr = Correspondences.create(init.refinement_points(cfg.pose), points, camera, init.q, init.t, conf, depth)
     # Padded (copies of the last image; each image is refined as if alone): held-out folds a
     # few unreadable images apart, and predict_test's split, then share one compilation.
@@ -373,23 +371,20 @@ def refined_poses(cfg: Config, camera, points: np.ndarray, init: PnPInit, conf: 
     out = {k: np.asarray(v)[: corr.batch] for k, v in padded._asdict().items()}
     out["t"], out["box_fitted"] = box_fallback(out["q"], out["t"], out["valid"], points, uv, camera,
                                                cfg.landmarks.margin, cfg.pose.box_fallback_iou)
-    out["q"], out["t"], out["turn"], out["turn_contrast"] = turn_check(load_image, out["q"], out["t"], points, camera,
-                                                                       cfg.pose.turn_check_ratio, skip)
     return out
 
 
-def stage_refine(cfg, ds, points, held, run_dir: Path) -> dict:
+def stage_refine(cfg, ds, points, run_dir: Path) -> dict:
     with np.load(run_dir / "init.npz") as f:
         init, conf, depth = PnPInit(**{k: f[k] for k in PnPInit._fields}), f["confidence"], f["depth_range"]
     with np.load(run_dir / "landmarks_pred.npz") as f:
-        uv, readable = f["uv"], f["valid"]
+        uv = f["uv"]
     t_start = time.perf_counter()
-    out = refined_poses(cfg, ds.camera, points, init, conf, depth, uv, lambda j: ds.load_image(int(held[j])), ~readable)
+    out = refined_poses(cfg, ds.camera, points, init, conf, depth, uv)
     seconds = time.perf_counter() - t_start
     atomic_write(run_dir / "refined.npz", lambda p: np.savez(p, **out))
     return {"seconds_with_compile": seconds, "valid_rate": float(out["valid"].mean()),
-            "lm_converged_rate": float(out["lm_converged"].mean()), "box_fitted": int(out["box_fitted"].sum()),
-            "turned": int((out["turn"] > 0).sum())}
+            "lm_converged_rate": float(out["lm_converged"].mean()), "box_fitted": int(out["box_fitted"].sum())}
 
 
 def _reprojection_errors(uv, points, q, t, camera) -> np.ndarray:
@@ -429,8 +424,6 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, m
         # Of those, the ones whose translation pose.box_fallback_iou fitted to the landmarks' box
         # (0 in runs from before it).
         "box_fitted": int(ref["box_fitted"][valid].sum()) if "box_fitted" in ref else 0,
-        # The poses pose.turn_check_ratio replaced by a quarter turn (0 in runs from before it).
-        "turned": int((ref["turn"][valid] > 0).sum()) if "turn" in ref else 0,
         "lm_converged_rate": float(ref["lm_converged"][valid].mean()),
         "init_valid_rate": float(init["valid"][valid].mean()),
     }
@@ -493,9 +486,7 @@ def write_report(run_dir: Path, metrics: dict, title: str) -> None:
             f"{metrics['invalid_poses']} refined poses are flagged invalid (pose.valid_* settings) and scored as "
             "they are: like the challenge, every image counts in the mean"
             + (f"; {metrics['box_fitted']} of them have their translation fitted to the landmarks' box "
-               "(pose.box_fallback_iou)" if metrics.get("box_fitted") else "")
-            + (f"; {metrics['turned']} poses were turned by a quarter turn about the body z axis, which the "
-               "antennas in the image favour (pose.turn_check_ratio)." if metrics.get("turned") else "."),
+               "(pose.box_fallback_iou)." if metrics.get("box_fitted") else "."),
             tables.table1(metrics),
             tables.box_line(metrics),
             tables.landmark_line(metrics),
@@ -553,7 +544,7 @@ def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True, toget
         everywhere=True,
     )
     runner.run("init", lambda: stage_init(cfg, ds, points, run_dir))
-    runner.run("refine", lambda: stage_refine(cfg, ds, points, held, run_dir))
+    runner.run("refine", lambda: stage_refine(cfg, ds, points, run_dir))
     runner.run("score", lambda: stage_score(fold, run_dir, truth, held, ds, cfg.landmarks.margin))
     metrics = runner.run("report", lambda: stage_report(run_dir, truth, held, ds, points))
     metrics["timings_s"] = runner.timings()

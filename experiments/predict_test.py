@@ -83,10 +83,9 @@ def predict_split(cfg: Config, ds, points, det_vars, lm_vars, progress: bool = T
     uv, conf, ok = predict_landmarks(ds, points, cfg, dataclasses.replace(blank, boxes=boxes), lm_vars, idx, boxes, True,
                                      candidates=cfg.heatmaps.points_per_landmark > 1, progress=progress)
     # As in the cv_fold run: RANSAC on the candidates within the boxes' depth range, then
-    # SA-LMPE on the points RANSAC chose, within the same range, the box fallback and the turn check.
+    # SA-LMPE on the points RANSAC chose, within the same range, and the box fallback.
     init, chosen_conf, depth = cv_fold.initial_poses(cfg, ds.camera, points, uv, conf, boxes)
-    out = cv_fold.refined_poses(cfg, ds.camera, points, init, chosen_conf, depth, uv[:, :, 0] if uv.ndim == 4 else uv,
-                                ds.load_image, ~(ok & box_ok))
+    out = cv_fold.refined_poses(cfg, ds.camera, points, init, chosen_conf, depth, uv[:, :, 0] if uv.ndim == 4 else uv)
     return {"q": out["q"], "t": out["t"], "readable": ok & box_ok, "valid": out["valid"]}
 
 

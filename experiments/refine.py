@@ -122,9 +122,6 @@ def refine_file(input_path: str, output_path: str, config: RefineConfig, devices
     jax.config.update("jax_enable_x64", True)  # before any array; float32 stays available as pose.dtype
     mesh = refine_mesh(devices) if devices > 1 else None
     arrays = load_correspondences(input_path)
-    if config.turn_check_ratio:
-        raise JaxposeInputError("pose.turn_check_ratio needs the images, which experiments.refine does not read: "
-                                "set it to 0 (cv_fold and predict_test apply it)")
     if config.box_fallback_iou and "image_size" not in arrays:
         raise JaxposeInputError(f"{input_path}: pose.box_fallback_iou needs the 'image_size' array (width, height)")
     if "image_size" in arrays:

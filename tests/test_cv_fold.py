@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from experiments import cv_fold
-from jaxpose.pose.turn_check import choose_turns
 
 TINY_NET = "{width: 8, stage1_planes: 8, stage1_blocks: 1, stage_modules: [1, 1], stage_blocks: [1, 1], head: quarter}"
 TINY_TRAIN = "{epochs: 1, batch_size: 4, lr_step_epochs: [], workers: 2, checkpoint_every: 100}"
@@ -32,9 +31,8 @@ def tiny_args(tmp_path, root):
                 f"detector: {{input_size: 64, input_height: 32, test_windows: [[96, 64]], loss: softmax_kl, "
                 f"box_candidates: 2, model: {TINY_NET}, "
                 f"train: {TINY_TRAIN}}}",
-                # The quick config's fallback for invalid poses (one-epoch nets give many), and
-                # the turn check at its lowest ratio (a turn as contrasted as the pose is taken).
-                "pose: {max_lm_steps: 3, box_fallback_iou: 0.8, turn_check_ratio: 1.0}",
+                # The quick config's fallback for invalid poses (one-epoch nets give many).
+                "pose: {max_lm_steps: 3, box_fallback_iou: 0.8}",
             ]
         )
     )
@@ -145,11 +143,6 @@ def test_refined_poses_score_against_the_labels(killed_then_resumed):
     assert fitted.dtype == bool and not (fitted & ref["valid"]).any()
     assert json.loads((tmp / "run" / "stages.json").read_text())["refine"]["summary"]["box_fitted"] == int(fitted.sum())
     assert m["box_fitted"] == int(fitted[valid].sum())
-    # The turn check read the readable images only, and turned a pose where its rule says.
-    turn, contrast = ref["turn"], ref["turn_contrast"]
-    assert contrast.shape == (len(valid), 4) and np.isnan(contrast[~valid]).all()
-    assert np.all(turn[~valid] == 0) and m["turned"] == int((turn[valid] > 0).sum())
-    np.testing.assert_array_equal(turn, choose_turns(contrast, 1.0))
 
 
 @pytest.mark.parametrize("windows, checked", [("[]", None), ("[[96, 64]]", [0, 2])])
@@ -194,7 +187,6 @@ BESIDE_THEN_ALONE = textwrap.dedent(
     import jax
     import numpy as np
     from experiments import cv_fold
-from jaxpose.pose.turn_check import choose_turns
     from jaxpose.config import load_config
     from jaxpose.data import fold_indices, open_split
     from jaxpose.landmarks import read_landmarks

@@ -93,11 +93,6 @@ def test_round_trip(corr, tmp_path, capsys):
     assert refine.main(["--input", str(path3), "--output", str(tmp_path / "p5.npz"),
                         "--set", "pose.box_fallback_iou=0.8"]) == 2
     assert "pose.box_fallback_iou needs the 'image_size' array" in capsys.readouterr().err
-    # The turn check reads images, which a correspondence file does not hold.
-    assert refine.main(["--input", str(path4), "--output", str(tmp_path / "p7.npz"),
-                        "--set", "pose.turn_check_ratio=2"]) == 2
-    assert "pose.turn_check_ratio needs the images" in capsys.readouterr().err
-    assert not (tmp_path / "p7.npz").exists()
 
 
 def _bad(path, tmp_path, **changes):

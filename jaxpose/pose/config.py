@@ -105,12 +105,6 @@ class RefineConfig:
     # SA-LMPE by cv_fold's refine stage, predict_test and experiments.refine (given the
     # frame's size); salmpe() itself has no landmarks' box and frame, and ignores it.
     box_fallback_iou: float = 0.0
-    # The check of each pose against its quarter turns about the body z axis by the image's
-    # antennas (jaxpose.pose.turn_check, not in the paper): a turn replaces the pose where its
-    # antenna contrast is at least this many times the pose's own. 0: off. Applied last, after
-    # the box fallback, by cv_fold's refine stage and predict_test, which read the images;
-    # experiments.refine reads none and refuses it.
-    turn_check_ratio: float = 0.0
 
     def __post_init__(self):
         choices = {
@@ -146,8 +140,6 @@ class RefineConfig:
             )
         if not 0 <= self.box_fallback_iou <= 1:
             raise JaxposeInputError(f"pose.box_fallback_iou must be in [0, 1] (0: off), got {self.box_fallback_iou!r}")
-        if not (self.turn_check_ratio == 0 or self.turn_check_ratio >= 1):
-            raise JaxposeInputError(f"pose.turn_check_ratio must be 0 (off) or >= 1, got {self.turn_check_ratio!r}")
         for key in ("lambda_delta", "lambda_eps"):
             if not 0 < getattr(self, key) <= 1:
                 raise JaxposeInputError(f"pose.{key} must be in (0, 1], got {getattr(self, key)!r}")
