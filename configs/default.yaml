@@ -56,6 +56,7 @@ heatmaps:
   candidates: 1
   candidate_min_ratio: 0.1
   test_rotations: 1
+  view_voters: false
 detector:
   model:
     width: 18
@@ -201,3 +202,4 @@ pose:
   valid_max_condition: 100000000.0
   valid_max_rms_px: 10.0
   box_fallback_iou: 0.0
+  vote_tol_rad: 0.3

@@ -13,9 +13,10 @@ stage it reached; training resumes from its last checkpoint):
   detector      train the detector on the other folds; boxes of the held-out fold
   landmark_net  train the landmark HRNet on the other folds; landmarks of the held-out
                 fold, from crops around the detector's boxes (checked by the net itself
-                with detector.box_candidates > 1)
+                with detector.box_candidates > 1); with heatmaps.view_voters, the voters' too
   init          RANSAC PnP on the predicted landmarks
-  refine        SA-LMPE over the whole fold in one batched call
+  refine        SA-LMPE over the whole fold in one batched call; with view voters, their own
+                RANSAC and SA-LMPE, and the attitude vote (jaxpose.pose.vote)
   score         metrics_scores.json: the paper's Table 1 before and after SA-LMPE
   report        report.md and its figures
 
@@ -74,6 +75,7 @@ from jaxpose.pose.box_fit import box_fallback
 from jaxpose.pose.ransac import PnPInit
 from jaxpose.pose.depth_prior import box_depth_range
 from jaxpose.pose.sharded import pad_batch
+from jaxpose.pose.vote import attitude_vote
 from jaxpose.report import figures, tables
 from jaxpose.stages import StageRunner
 from jaxpose.train.checkpoint import config_differences
@@ -90,6 +92,7 @@ from jaxpose.train.tasks import (
     landmark_errors,
     landmark_task,
     predict_landmarks,
+    predict_voters,
 )
 
 STAGES = ["data", "landmarks", "ground_truth", "detector", "landmark_net", "init", "refine", "score", "report"]
@@ -306,6 +309,10 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
     # uv / confidence: the decoder's point per landmark; with candidates, all of them too.
     arrays = {"uv": uv[:, :, 0], "confidence": conf[:, :, 0], "candidates_uv": uv, "candidates_confidence": conf} \
         if candidates else {"uv": uv, "confidence": conf}
+    if cfg.heatmaps.view_voters:
+        arrays["voter_uv"], arrays["voter_confidence"], voters_valid = predict_voters(
+            ds, points, cfg, truth, nets.variables, held, boxes, nets.ensemble, progress=progress)
+        valid &= voters_valid
     # boxes: the held-out images' boxes the first crops were cut from (the checked ones).
     if distributed.is_writer():
         atomic_write(run_dir / "landmarks_pred.npz",
@@ -374,17 +381,44 @@ def refined_poses(cfg: Config, camera, points: np.ndarray, init: PnPInit, conf: 
     return out
 
 
+def voted_poses(cfg: Config, camera, points: np.ndarray, pooled: dict[str, np.ndarray], voter_uv: np.ndarray,
+                voter_conf: np.ndarray, boxes: np.ndarray) -> dict[str, np.ndarray]:
+    """``pooled`` (refined_poses' result) where it wins the attitude vote, else the winning
+    view voter's pose (heatmaps.view_voters): each voter's candidates, (B, V, N, C, 2) and
+    (B, V, N, C), get RANSAC within the depth range of ``boxes`` and SA-LMPE as the pooled
+    ones did; each pose weighs its SA-LMPE inliers, the pooled one all N landmarks
+    (jaxpose.pose.vote). Every array is the chosen pose's; ``vote_choice`` (B,) is 0 for the
+    pooled pose and v + 1 for voter v, ``vote_q`` (B, 1 + V, 4) and ``vote_weight`` (B, 1 + V)
+    what the vote saw."""
+    poses = [pooled]
+    for v in range(voter_uv.shape[1]):
+        init, conf, depth = initial_poses(cfg, camera, points, voter_uv[:, v], voter_conf[:, v], boxes)
+        poses.append(refined_poses(cfg, camera, points, init, conf, depth, voter_uv[:, v, :, 0]))
+    q = np.stack([p["q"] for p in poses], 1)
+    weight = np.stack([np.full(len(q), float(len(points)))] + [p["inliers"].sum(1).astype(float) for p in poses[1:]], 1)
+    choice = np.asarray(attitude_vote(jnp.asarray(q), jnp.asarray(weight), cfg.pose.vote_tol_rad))
+    rows = np.arange(len(q))
+    out = {k: np.stack([p[k] for p in poses], 1)[rows, choice] for k in pooled}
+    return {**out, "vote_choice": choice, "vote_q": q, "vote_weight": weight}
+
+
 def stage_refine(cfg, ds, points, run_dir: Path) -> dict:
     with np.load(run_dir / "init.npz") as f:
         init, conf, depth = PnPInit(**{k: f[k] for k in PnPInit._fields}), f["confidence"], f["depth_range"]
     with np.load(run_dir / "landmarks_pred.npz") as f:
         uv = f["uv"]
+        voters = (f["voter_uv"], f["voter_confidence"]) if "voter_uv" in f else None
+    if cfg.heatmaps.view_voters and voters is None:
+        _log.warning("heatmaps.view_voters: the landmark_net stage stored no voters' landmarks; no vote")
     t_start = time.perf_counter()
     out = refined_poses(cfg, ds.camera, points, init, conf, depth, uv)
+    if voters is not None:
+        out = voted_poses(cfg, ds.camera, points, out, *voters, crop_boxes(run_dir))
     seconds = time.perf_counter() - t_start
     atomic_write(run_dir / "refined.npz", lambda p: np.savez(p, **out))
     return {"seconds_with_compile": seconds, "valid_rate": float(out["valid"].mean()),
-            "lm_converged_rate": float(out["lm_converged"].mean()), "box_fitted": int(out["box_fitted"].sum())}
+            "lm_converged_rate": float(out["lm_converged"].mean()), "box_fitted": int(out["box_fitted"].sum()),
+            **({"voted": int((out["vote_choice"] > 0).sum())} if voters is not None else {})}
 
 
 def _reprojection_errors(uv, points, q, t, camera) -> np.ndarray:
@@ -424,6 +458,8 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, m
         # Of those, the ones whose translation pose.box_fallback_iou fitted to the landmarks' box
         # (0 in runs from before it).
         "box_fitted": int(ref["box_fitted"][valid].sum()) if "box_fitted" in ref else 0,
+        # The poses a view voter's replaced in the attitude vote (heatmaps.view_voters; 0 without).
+        "voted": int((ref["vote_choice"][valid] > 0).sum()) if "vote_choice" in ref else 0,
         "lm_converged_rate": float(ref["lm_converged"][valid].mean()),
         "init_valid_rate": float(init["valid"][valid].mean()),
     }
@@ -486,7 +522,9 @@ def write_report(run_dir: Path, metrics: dict, title: str) -> None:
             f"{metrics['invalid_poses']} refined poses are flagged invalid (pose.valid_* settings) and scored as "
             "they are: like the challenge, every image counts in the mean"
             + (f"; {metrics['box_fitted']} of them have their translation fitted to the landmarks' box "
-               "(pose.box_fallback_iou)." if metrics.get("box_fitted") else "."),
+               "(pose.box_fallback_iou)." if metrics.get("box_fitted") else ".")
+            + (f" The attitude vote of the view voters replaced {metrics['voted']} pooled poses "
+               "(heatmaps.view_voters)." if metrics.get("voted") else ""),
             tables.table1(metrics),
             tables.box_line(metrics),
             tables.landmark_line(metrics),
@@ -592,6 +630,7 @@ def run_all(cfg: Config, run_dir: Path, progress: bool = True, together: bool = 
         "outliers_per_image": float((n * [m["outliers_per_image"] for m in per_fold]).sum() / n.sum()),
         "invalid_poses": int(sum(m["invalid_poses"] for m in per_fold)),
         "box_fitted": int(sum(m.get("box_fitted", 0) for m in per_fold)),
+        "voted": int(sum(m.get("voted", 0) for m in per_fold)),
         "timings_s": {k: float(sum(m["timings_s"][k] for m in per_fold)) for k in per_fold[0]["timings_s"]},
     }
     if distributed.is_writer():

@@ -31,7 +31,7 @@ from jaxpose.io import atomic_write_json
 from jaxpose.landmarks import read_landmarks
 from jaxpose.metrics import write_submission
 from jaxpose.train.ensemble import stack_variables
-from jaxpose.train.tasks import Truth, choose_boxes, detector_boxes, predict_landmarks
+from jaxpose.train.tasks import Truth, choose_boxes, detector_boxes, predict_landmarks, predict_voters
 
 TEST_SPLITS = {"speed": ("test", "real_test"), "speedplus": ("lightbox", "sunlamp")}
 HELD_OUT_LABELS = "test_labels.json"
@@ -86,6 +86,11 @@ def predict_split(cfg: Config, ds, points, det_vars, lm_vars, progress: bool = T
     # SA-LMPE on the points RANSAC chose, within the same range, and the box fallback.
     init, chosen_conf, depth = cv_fold.initial_poses(cfg, ds.camera, points, uv, conf, boxes)
     out = cv_fold.refined_poses(cfg, ds.camera, points, init, chosen_conf, depth, uv[:, :, 0] if uv.ndim == 4 else uv)
+    if cfg.heatmaps.view_voters:  # and the view voters' attitude vote
+        voter_uv, voter_conf, voters_ok = predict_voters(ds, points, cfg, dataclasses.replace(blank, boxes=boxes), lm_vars,
+                                                         idx, boxes, True, progress=progress)
+        out = cv_fold.voted_poses(cfg, ds.camera, points, out, voter_uv, voter_conf, boxes)
+        ok &= voters_ok
     return {"q": out["q"], "t": out["t"], "readable": ok & box_ok, "valid": out["valid"]}
 
 

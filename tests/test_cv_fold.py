@@ -6,10 +6,12 @@ import time
 
 import cv2
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from experiments import cv_fold
+from jaxpose.pose.vote import attitude_vote
 
 TINY_NET = "{width: 8, stage1_planes: 8, stage1_blocks: 1, stage_modules: [1, 1], stage_blocks: [1, 1], head: quarter}"
 TINY_TRAIN = "{epochs: 1, batch_size: 4, lr_step_epochs: [], workers: 2, checkpoint_every: 100}"
@@ -23,8 +25,9 @@ def tiny_args(tmp_path, root):
                 f"data: {{root: {root}, n_folds: 6}}",
                 "synthetic: {n: 40, seed: 2, scale: 0.1}",
                 f"model: {TINY_NET}",
-                # Two chains of passes: RANSAC gets 2 x 2 candidates per landmark.
-                "heatmaps: {input_size: 64, candidates: 2, first_margin: [1.4, 1.15]}",
+                # Two chains of passes: RANSAC gets 2 x 2 candidates per landmark; the first
+                # chain's two test views also run one by one as view voters.
+                "heatmaps: {input_size: 64, candidates: 2, first_margin: [1.4, 1.15], test_rotations: 2, view_voters: true}",
                 f"train: {TINY_TRAIN}",
                 # Two boxes per image from the training window and one from a larger one, which
                 # the landmark net checks.
@@ -90,6 +93,18 @@ def test_resumes_at_the_stage_it_reached(killed_then_resumed, capsys):
         np.testing.assert_array_equal(lm_boxes, f["candidate_boxes"][np.arange(len(choice)), choice])
     assert box_scores.shape == (len(choice), 4) and np.all(np.isfinite(box_scores))
     assert metrics["boxes_switched"] == int((choice > 0).sum())
+    # The view voters: two of them, each with its own candidates, RANSAC and SA-LMPE; each
+    # image's pose is the one the vote chose.
+    with np.load(tmp / "run" / "landmarks_pred.npz") as f:
+        assert f["voter_uv"].shape == (len(choice), 2, 11, 2, 2) and f["voter_confidence"].shape == (len(choice), 2, 11, 2)
+        readable = f["valid"]
+    with np.load(tmp / "run" / "refined.npz") as f:
+        vote_q, weight, pick, q = f["vote_q"], f["vote_weight"], f["vote_choice"], f["q"]
+    assert vote_q.shape == (len(choice), 3, 4) and np.all(weight[:, 0] == 11) and np.all(weight[:, 1:] <= 11)
+    np.testing.assert_array_equal(pick, attitude_vote(jnp.asarray(vote_q), jnp.asarray(weight), 0.3))
+    np.testing.assert_array_equal(q, vote_q[np.arange(len(q)), pick])
+    assert metrics["voted"] == int((pick[readable] > 0).sum())
+    assert not np.allclose(vote_q[:, 1], vote_q[:, 2])  # the voters' own poses
     assert 0 <= metrics["detection_checked"]["iou_mean"] <= 1
 
 
@@ -248,8 +263,9 @@ def test_the_net_trained_beside_the_detector_is_the_one_trained_alone(killed_the
 
 def test_an_ensemble_of_one_net_twice_predicts_as_the_net(killed_then_resumed, tmp_path):
     """The landmark_net stage with an ensemble (stacked variables, averaged maps) of the run's
-    own net twice writes the predictions the net alone wrote: boxes checked, landmarks and
-    their candidates."""
+    own net twice writes the predictions the net alone writes: boxes checked, landmarks and
+    their candidates. One test view and no voters: the one-epoch net's flat maps, averaged over
+    two views, have near-ties that the ensemble's rounding resolves either way."""
     import dataclasses
     import shutil
 
@@ -260,7 +276,8 @@ def test_an_ensemble_of_one_net_twice_predicts_as_the_net(killed_then_resumed, t
     tmp, args, _, _ = killed_then_resumed
     run = tmp / "run"  # the landmark_net stage finished before the kill
     cfg = load_config(args[1], [])
-    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, fold=2))
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, fold=2),
+                              heatmaps=dataclasses.replace(cfg.heatmaps, test_rotations=1, view_voters=False))
     ds = open_training_split(cfg.data)
     train_idx, held = fold_indices(len(ds), 2, cfg.data.n_folds)
     points = np.asarray(read_landmarks(run / "landmarks.json").points)
@@ -269,9 +286,11 @@ def test_an_ensemble_of_one_net_twice_predicts_as_the_net(killed_then_resumed, t
     assert not net.ensemble
     twice = cv_fold.Trained(net.states * 2)
     assert twice.ensemble and jax.tree.leaves(twice.variables)[0].shape[0] == 2
-    shutil.copy(run / "boxes.npz", tmp_path)
-    cv_fold.stage_landmark_net(cfg, ds, points, truth, train_idx, held, tmp_path, False, trained=lambda: twice)
-    with np.load(run / "landmarks_pred.npz") as one, np.load(tmp_path / "landmarks_pred.npz") as two:
+    for name, nets in (("one", net), ("two", twice)):
+        (tmp_path / name).mkdir()
+        shutil.copy(run / "boxes.npz", tmp_path / name)
+        cv_fold.stage_landmark_net(cfg, ds, points, truth, train_idx, held, tmp_path / name, False, trained=lambda n=nets: n)
+    with np.load(tmp_path / "one" / "landmarks_pred.npz") as one, np.load(tmp_path / "two" / "landmarks_pred.npz") as two:
         assert sorted(one.files) == sorted(two.files) and "candidates_uv" in one.files and "box_choice" in one.files
         for k in one.files:
             np.testing.assert_allclose(two[k], one[k], atol=1e-3, err_msg=k)

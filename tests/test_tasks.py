@@ -37,6 +37,7 @@ from jaxpose.train.tasks import (
     landmark_task,
     predict_all,
     predict_landmarks,
+    predict_voters,
     mirrors,
     quarter_turns,
     to_input,
@@ -288,6 +289,37 @@ def test_a_quarter_turned_chain_with_four_test_views_predicts_the_upright_chains
     assert np.mean(np.linalg.norm(uv[:, :, 1:] - upright[0], axis=-1) < 1e-3) < 0.2
     crop = lambda turn: landmark_task(ds, TANGO_LANDMARKS, cfg, truth, boxes=boxes, rotation_deg=turn).sample(0, None)  # noqa: E731
     np.testing.assert_array_equal(crop(90.0)["image"], np.rot90(crop(0.0)["image"], -1))
+
+
+def test_view_voters_are_the_first_chain_one_view_at_a_time(tiny):
+    # Voter v is the first chain's margin and turn, one view, every crop turned by v half turns
+    # more (two test views): the chain predict_landmarks runs with those settings, re-cropped
+    # on its own landmarks.
+    cfg, ds, truth = tiny
+    cfg = _with_heatmaps(cfg, test_rotations=2, view_voters=True, candidates=2, recrop=1, first_margin=(1.4, 1.2),
+                         chain_rotation_deg=(45.0, 0.0))
+    task = landmark_task(ds, TANGO_LANDMARKS, cfg, truth)
+    variables = init_variables(task.model, (1, 64, 64, 1), seed=0, scheme="he")
+    idx = np.arange(len(ds))
+    boxes = truth.boxes + np.array([6.0, -4.0, 6.0, -4.0])
+    uv, conf, valid = predict_voters(ds, TANGO_LANDMARKS, cfg, truth, variables, idx, boxes)
+    assert uv.shape == (len(ds), 2, len(TANGO_LANDMARKS), 2, 2) and conf.shape == uv.shape[:-1] and valid.all()
+    for v, turn in enumerate((45.0, 225.0)):
+        alone = _with_heatmaps(cfg, test_rotations=1, view_voters=False, first_margin=1.4, chain_rotation_deg=(turn,))
+        want = predict_landmarks(ds, TANGO_LANDMARKS, alone, truth, variables, idx, boxes, candidates=True)
+        np.testing.assert_array_equal(uv[:, v], want[0])
+        np.testing.assert_array_equal(conf[:, v], want[1])
+    # The untrained net is not equivariant under a half turn: the voters see other crops.
+    assert np.mean(np.linalg.norm(uv[:, 0] - uv[:, 1], axis=-1) < 1e-3) < 0.5
+
+
+def test_view_voters_need_test_views_and_turn_with_the_first_chain():
+    assert HeatmapConfig(test_rotations=4, view_voters=True).voter_rotations == (0.0, 90.0, 180.0, 270.0)
+    assert HeatmapConfig(test_rotations=2, view_voters=True, first_margin=(1.6, 4.0),
+                         chain_rotation_deg=(45.0, 0.0)).voter_rotations == (45.0, 225.0)
+    assert HeatmapConfig(test_rotations=4).voter_rotations == ()
+    with pytest.raises(JaxposeInputError, match="heatmaps.view_voters needs heatmaps.test_rotations 2 or 4"):
+        HeatmapConfig(view_voters=True)
 
 
 def test_chain_rotations_are_one_per_chain():

@@ -105,6 +105,11 @@ class RefineConfig:
     # SA-LMPE by cv_fold's refine stage, predict_test and experiments.refine (given the
     # frame's size); salmpe() itself has no landmarks' box and frame, and ignores it.
     box_fallback_iou: float = 0.0
+    # The attitude vote of the view voters (heatmaps.view_voters; jaxpose.pose.vote): poses
+    # whose rotations lie within this angle (radians) of each other support each other. Applied
+    # by cv_fold's refine stage and predict_test; salmpe() and experiments.refine have one pose
+    # per image and ignore it.
+    vote_tol_rad: float = 0.3
 
     def __post_init__(self):
         choices = {
@@ -115,7 +120,7 @@ class RefineConfig:
         for key, allowed in choices.items():
             if getattr(self, key) not in allowed:
                 raise JaxposeInputError(f"pose.{key} must be one of {allowed}, got {getattr(self, key)!r}")
-        positive = ("delta0", "eps0", "delta_min", "eps_min", "ransac_reproj_px", "rtol", "atol",
+        positive = ("vote_tol_rad", "delta0", "eps0", "delta_min", "eps_min", "ransac_reproj_px", "rtol", "atol",
                     "valid_min_depth_m", "valid_max_condition", "valid_max_rms_px")
         for key in positive:
             if not getattr(self, key) > 0:

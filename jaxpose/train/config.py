@@ -105,6 +105,11 @@ class HeatmapConfig:
     # degrees (4) or 0 and 180 (2), each turned back; a quarter turn of a square crop is exact
     # on the heatmap grid. 1 is the paper (one forward pass per crop).
     test_rotations: Literal[1, 2, 4] = 1
+    # View voters: the first chain run again view by view, each of its test_rotations views a
+    # chain of passes of its own (one view, re-cropped on its own landmarks) whose pose votes
+    # on the attitude with the pooled one (jaxpose.pose.vote, pose.vote_tol_rad): the net
+    # turns the satellite on different images in different views. Needs test_rotations > 1.
+    view_voters: bool = False
 
     def __post_init__(self):
         _check_input_side("heatmaps.input_size", self.input_size)
@@ -137,6 +142,8 @@ class HeatmapConfig:
                     raise JaxposeInputError(f"heatmaps.{key} must be a positive number, got {value!r}")
         if self.test_rotations not in (1, 2, 4):
             raise JaxposeInputError(f"heatmaps.test_rotations must be 1, 2 or 4, got {self.test_rotations!r}")
+        if self.view_voters and self.test_rotations == 1:
+            raise JaxposeInputError("heatmaps.view_voters needs heatmaps.test_rotations 2 or 4: one view would vote as the first chain")
         if not 0 < self.candidate_min_ratio <= 1:
             raise JaxposeInputError(f"heatmaps.candidate_min_ratio must be in (0, 1], got {self.candidate_min_ratio!r}")
 
@@ -151,6 +158,14 @@ class HeatmapConfig:
     def chain_rotations(self) -> tuple[float, ...]:
         """The in-plane turn (degrees) of each chain's crops (``chain_rotation_deg``)."""
         return self.chain_rotation_deg or (0.0,) * len(self.chain_margins)
+
+    @property
+    def voter_rotations(self) -> tuple[float, ...]:
+        """The in-plane turn (degrees) of each view voter's chain (``view_voters``): the first
+        chain's turn plus each test view's; empty without voters."""
+        if not self.view_voters:
+            return ()
+        return tuple(self.chain_rotations[0] + 360.0 * i / self.test_rotations for i in range(self.test_rotations))
 
     @property
     def points_per_landmark(self) -> int:
@@ -354,7 +369,7 @@ class DetectorConfig:
 # last step).
 RUNTIME_FIELDS = (
     "checkpoint_every", "keep_checkpoints", "workers", "prefetch", "log_every", "recrop", "candidates", "candidate_min_ratio",
-    "first_margin", "recrop_margin", "chain_rotation_deg", "test_rotations", "test_flips",
+    "first_margin", "recrop_margin", "chain_rotation_deg", "test_rotations", "view_voters", "test_flips",
     "box_candidates", "box_nms_radius", "box_switch_ratio", "box_confidence_power", "box_check_passes", "test_windows",
     "conv_path", "up2_path", "block_outputs", "cache_mb", "bn_stats_images",
 )

@@ -372,7 +372,8 @@ def choose_boxes(
             f"{candidates.shape[:2]} candidates, got {None if candidate_confidence is None else np.shape(candidate_confidence)}"
         )
     passes = cfg.detector.box_check_passes
-    check = dataclasses.replace(cfg, heatmaps=dataclasses.replace(cfg.heatmaps, test_rotations=1, recrop=passes - 1))
+    check = dataclasses.replace(cfg, heatmaps=dataclasses.replace(cfg.heatmaps, test_rotations=1, view_voters=False,
+                                                                  recrop=passes - 1))
     scores, readable, cropped = [], [], []
     for k in range(candidates.shape[1]):
         boxes = np.array(truth.boxes, dtype=np.float64, copy=True)
@@ -425,6 +426,23 @@ def predict_landmarks(
         return results[0]
     uv, conf = (np.concatenate([r[i] for r in results], axis=2) for i in (0, 1))
     return uv, conf, np.logical_and.reduce([r[2] for r in results])
+
+
+def predict_voters(
+    ds: PoseDataset, points: np.ndarray, cfg: Config, truth: Truth, variables: dict, indices: np.ndarray,
+    boxes: np.ndarray, ensemble: bool = False, progress: bool = False,
+):
+    """The view voters' candidates (``heatmaps.view_voters``): (uv (n, V, k, c, 2), confidence
+    (n, V, k, c), valid (n,)) of ``indices``, V = ``heatmaps.test_rotations``, c =
+    ``heatmaps.candidates``. Voter v is the first chain of ``predict_landmarks`` with one view,
+    every crop turned by the chain's turn plus v full turns / V: each voter re-crops on its
+    own landmarks, so its mistakes are its own. ``progress``: a bar per pass."""
+    hm = cfg.heatmaps
+    one = dataclasses.replace(cfg, heatmaps=dataclasses.replace(hm, test_rotations=1, view_voters=False))
+    results = [_predict_chain(ds, points, one, truth, variables, indices, boxes, hm.chain_margins[0], turn, ensemble,
+                              True, f"view voter {v + 1}/{len(hm.voter_rotations)}" if progress else None)[:3]
+               for v, turn in enumerate(hm.voter_rotations)]
+    return np.stack([r[0] for r in results], 1), np.stack([r[1] for r in results], 1), np.logical_and.reduce([r[2] for r in results])
 
 
 def _predict_chain(
