@@ -108,6 +108,14 @@ heatmaps:
   # after SA-LMPE 0.516 -> 0.424 and 0.460 -> 0.375, median E_R 2.22 -> 1.60 and 2.26 -> 1.65
   # deg, landmark median 3.95 -> 2.89 and 3.61 -> 2.73 px. (docs/results.md: "2026-12-16 22:15")
   test_rotations: 4
+  # The first chain's four views also run one by one, each its own chain of passes with its own
+  # RANSAC and SA-LMPE, and their poses vote on the attitude with the pooled one (pose.vote_tol_rad
+  # 0.3; jaxpose.pose.vote). The nets of runs/h24_f1 and runs/h24_f2 (folds 1 and 2, from
+  # scratch): mean S after SA-LMPE 0.1079 -> 0.0963 / 0.1273 -> 0.1189, flips 29 -> 25 / 33 ->
+  # 32, 17 / 14 poses replaced, median S unchanged. The voters chosen on fold 1 (the same vote
+  # with the turned chain's four views: 0.1202, with all twelve views of the three chains: 0.1127).
+  # (docs/results.md: "2026-12-25 03:20")
+  view_voters: true
 train:
   seed: 0
   fold: 1
