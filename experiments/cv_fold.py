@@ -452,6 +452,7 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, m
         "landmarks_chosen": _landmark_error(truth, held, init["points2d"], valid),
         "init": pose_report(q_gt, t_gt, init["q"][valid], init["t"][valid]),
         "refined": pose_report(q_gt, t_gt, ref["q"][valid], ref["t"][valid]),
+        # (On poses the vote took from a view voter, its inlier mask over the pooled points.)
         "outliers_per_image": outliers_per_image(init["points2d"], ref["inliers"], valid),
         # Invalid poses are scored as they are (the challenge scores every image): counted here.
         "invalid_poses": int((~ref["valid"][valid]).sum()),

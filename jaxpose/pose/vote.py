@@ -5,8 +5,9 @@ on a few per cent of the images (the body is nearly square; docs/results.md, "20
 15:50"), and it does so on different images from different views of the same crop. So besides
 the pooled pose (RANSAC over every chain's candidates, then SA-LMPE) each test-time view of the
 first chain gives a pose of its own, and the poses vote: each supports every pose whose
-attitude lies within ``tol`` of its own, with a weight (its SA-LMPE inliers, the pooled pose
-all of its landmarks). The pooled pose stands unless another has strictly more support.
+attitude lies within ``tol_rad`` of its own, with a weight (its SA-LMPE inliers, the pooled
+pose all of its landmarks). The pooled pose stands unless another has strictly more support.
+The choice is discrete: nothing is differentiated through it.
 """
 
 from __future__ import annotations

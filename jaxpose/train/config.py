@@ -143,7 +143,9 @@ class HeatmapConfig:
         if self.test_rotations not in (1, 2, 4):
             raise JaxposeInputError(f"heatmaps.test_rotations must be 1, 2 or 4, got {self.test_rotations!r}")
         if self.view_voters and self.test_rotations == 1:
-            raise JaxposeInputError("heatmaps.view_voters needs heatmaps.test_rotations 2 or 4: one view would vote as the first chain")
+            raise JaxposeInputError(
+                "heatmaps.view_voters needs heatmaps.test_rotations 2 or 4: one view would vote as the first chain"
+            )
         if not 0 < self.candidate_min_ratio <= 1:
             raise JaxposeInputError(f"heatmaps.candidate_min_ratio must be in (0, 1], got {self.candidate_min_ratio!r}")
 
