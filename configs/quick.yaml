@@ -114,7 +114,8 @@ heatmaps:
   # scratch): mean S after SA-LMPE 0.1079 -> 0.0963 / 0.1273 -> 0.1189, flips 29 -> 25 / 33 ->
   # 32, 17 / 14 poses replaced, median S unchanged. The voters chosen on fold 1 (the same vote
   # with the turned chain's four views: 0.1202, with all twelve views of the three chains: 0.1127).
-  # (docs/results.md: "2026-12-25 03:20")
+  # Cost: ~1.6 minutes a fold (fold 1's predictions 184 -> 265 s, refine 4 -> 19 s).
+  # (docs/results.md: "2026-12-25 03:20", "03:40")
   view_voters: true
 train:
   seed: 0
