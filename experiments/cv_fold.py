@@ -407,7 +407,8 @@ def stage_refine(cfg, ds, points, run_dir: Path) -> dict:
         init, conf, depth = PnPInit(**{k: f[k] for k in PnPInit._fields}), f["confidence"], f["depth_range"]
     with np.load(run_dir / "landmarks_pred.npz") as f:
         uv = f["uv"]
-        voters = (f["voter_uv"], f["voter_confidence"]) if "voter_uv" in f else None
+        # The setting decides, not the file: a resume with view_voters off after a stage that stored them does not vote.
+        voters = (f["voter_uv"], f["voter_confidence"]) if "voter_uv" in f and cfg.heatmaps.view_voters else None
     if cfg.heatmaps.view_voters and voters is None:
         _log.warning("heatmaps.view_voters: the landmark_net stage stored no voters' landmarks; no vote")
     t_start = time.perf_counter()

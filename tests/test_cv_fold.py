@@ -160,6 +160,31 @@ def test_refined_poses_score_against_the_labels(killed_then_resumed):
     assert m["box_fitted"] == int(fitted[valid].sum())
 
 
+def test_the_refine_stage_votes_only_where_the_config_asks(killed_then_resumed, tmp_path):
+    """With heatmaps.view_voters off, the refine stage ignores the voters a run stored and
+    returns the pooled poses, the ones the vote saw as its pose 0."""
+    import dataclasses
+    import shutil
+
+    from jaxpose.config import load_config
+    from jaxpose.data import open_training_split
+    from jaxpose.landmarks import read_landmarks
+
+    tmp, args, _, _ = killed_then_resumed
+    run = tmp / "run"
+    if not (run / "refined.npz").exists():
+        assert cv_fold.main(args) == 0
+    for name in ("init.npz", "landmarks_pred.npz"):
+        shutil.copy(run / name, tmp_path)
+    cfg = load_config(args[1], [])
+    off = dataclasses.replace(cfg, heatmaps=dataclasses.replace(cfg.heatmaps, view_voters=False))
+    points = np.asarray(read_landmarks(run / "landmarks.json").points)
+    summary = cv_fold.stage_refine(off, open_training_split(cfg.data), points, tmp_path)
+    with np.load(tmp_path / "refined.npz") as pooled, np.load(run / "refined.npz") as voted:
+        assert "vote_choice" not in pooled.files and "voted" not in summary
+        np.testing.assert_array_equal(pooled["q"], voted["vote_q"][:, 0])
+
+
 @pytest.mark.parametrize("windows, checked", [("[]", None), ("[[96, 64]]", [0, 2])])
 def test_a_resume_checks_the_stored_boxes_its_settings_ask_for(killed_then_resumed, tmp_path, windows, checked):
     """detector.box_candidates and test_windows are runtime settings: set to 1 box per window
