@@ -80,15 +80,16 @@ def predict_split(cfg: Config, ds, points, det_vars, lm_vars, progress: bool = T
     if several:  # as in the cv_fold run: the landmark net checks the detector's peaks
         boxes = choose_boxes(ds, points, cfg, blank, lm_vars, idx, boxes, ensemble=True, progress=progress,
                              candidate_confidence=box_conf)[0]
-    uv, conf, ok = predict_landmarks(ds, points, cfg, dataclasses.replace(blank, boxes=boxes), lm_vars, idx, boxes, True,
+    boxed = dataclasses.replace(blank, boxes=boxes)
+    uv, conf, ok = predict_landmarks(ds, points, cfg, boxed, lm_vars, idx, boxes, True,
                                      candidates=cfg.heatmaps.points_per_landmark > 1, progress=progress)
     # As in the cv_fold run: RANSAC on the candidates within the boxes' depth range, then
     # SA-LMPE on the points RANSAC chose, within the same range, and the box fallback.
     init, chosen_conf, depth = cv_fold.initial_poses(cfg, ds.camera, points, uv, conf, boxes)
     out = cv_fold.refined_poses(cfg, ds.camera, points, init, chosen_conf, depth, uv[:, :, 0] if uv.ndim == 4 else uv)
     if cfg.heatmaps.view_voters:  # and the view voters' attitude vote
-        voter_uv, voter_conf, voters_ok = predict_voters(ds, points, cfg, dataclasses.replace(blank, boxes=boxes), lm_vars,
-                                                         idx, boxes, True, progress=progress)
+        voter_uv, voter_conf, voters_ok = predict_voters(ds, points, cfg, boxed, lm_vars, idx, boxes, True,
+                                                         progress=progress)
         out = cv_fold.voted_poses(cfg, ds.camera, points, out, voter_uv, voter_conf, boxes)
         ok &= voters_ok
     return {"q": out["q"], "t": out["t"], "readable": ok & box_ok, "valid": out["valid"]}

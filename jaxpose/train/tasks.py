@@ -442,7 +442,8 @@ def predict_voters(
     results = [_predict_chain(ds, points, one, truth, variables, indices, boxes, hm.chain_margins[0], turn, ensemble,
                               True, f"view voter {v + 1}/{len(hm.voter_rotations)}" if progress else None)[:3]
                for v, turn in enumerate(hm.voter_rotations)]
-    return np.stack([r[0] for r in results], 1), np.stack([r[1] for r in results], 1), np.logical_and.reduce([r[2] for r in results])
+    uv, conf, valid = zip(*results)
+    return np.stack(uv, 1), np.stack(conf, 1), np.logical_and.reduce(valid)
 
 
 def _predict_chain(
