@@ -542,9 +542,10 @@ def write_report(run_dir: Path, metrics: dict, title: str) -> None:
 # --- one fold, all folds ----------------------------------------------------------------------
 
 
-def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True, together: bool = True) -> dict:
+def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True, together: bool = True,
+             label: str = "") -> dict:
     """One fold's stages (module docstring); ``together``: the landmark net trains beside the
-    detector on a single host."""
+    detector on a single host; ``label`` starts each stage's line (--fold all: which fold)."""
     check_config(cfg, fold)
     cfg = dataclasses.replace(
         cfg,
@@ -555,7 +556,8 @@ def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True, toget
     writer = distributed.is_writer()
     if writer:
         _check_run_config(cfg, run_dir)
-    runner = StageRunner(run_dir, STAGES, echo=print if writer else _log.info, writer=writer, sync=distributed.barrier)
+    say = print if writer else _log.info
+    runner = StageRunner(run_dir, STAGES, echo=lambda line: say(label + line), writer=writer, sync=distributed.barrier)
     runner.run("data", lambda: stage_data(cfg, progress))
     ds = open_training_split(cfg.data)
     train_idx, held = fold_indices(len(ds), fold, cfg.data.n_folds)
@@ -608,7 +610,14 @@ def _check_run_config(cfg: Config, run_dir: Path) -> None:
 
 
 def run_all(cfg: Config, run_dir: Path, progress: bool = True, together: bool = True) -> dict:
-    per_fold = [run_fold(cfg, f, run_dir / f"fold{f}", progress, together) for f in range(1, cfg.data.n_folds + 1)]
+    per_fold = []
+    for f in range(1, cfg.data.n_folds + 1):
+        label = f"fold {f}/{cfg.data.n_folds} "
+        per_fold.append(run_fold(cfg, f, run_dir / f"fold{f}", progress, together, label=label))
+        if distributed.is_writer():
+            m = per_fold[-1]
+            print(f"{label}done: mean S {m['init']['S']:.4f} -> {m['refined']['S']:.4f} after SA-LMPE, "
+                  f"{m['n_images']} images, {sum(m['timings_s'].values()) / 60:.1f} min of stages")
     n = np.array([m["n_images"] for m in per_fold], float)
 
     def pooled(section: str, key: str):

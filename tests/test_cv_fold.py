@@ -384,7 +384,7 @@ def test_predict_test_needs_a_finished_run(tmp_path, capsys):
     assert "no finished cv_fold run" in capsys.readouterr().err
 
 
-def test_fold_all_pools_the_folds_images(killed_then_resumed, tmp_path, monkeypatch):
+def test_fold_all_pools_the_folds_images(killed_then_resumed, tmp_path, monkeypatch, capsys):
     """--fold all: means weighted by the folds' images, counts summed (its folds are the
     tiny run's metrics, the second with another S and half the images)."""
     from jaxpose.config import load_config
@@ -399,8 +399,12 @@ def test_fold_all_pools_the_folds_images(killed_then_resumed, tmp_path, monkeypa
         m["detection_checked"] = {"iou_mean": iou, "iou_median": iou, "iou_below_half": 0.0}
         m["boxes_switched"] = switched
     folds = {1: one, 2: two}
-    monkeypatch.setattr(cv_fold, "run_fold", lambda cfg, f, *a: folds[f])
+    labels = []
+    monkeypatch.setattr(cv_fold, "run_fold", lambda cfg, f, *a, label: labels.append(label) or folds[f])
     agg = cv_fold.run_all(load_config(None, ["data.n_folds=2"]), tmp_path / "all", progress=False)
+    assert labels == ["fold 1/2 ", "fold 2/2 "]
+    out = capsys.readouterr().out
+    assert f"fold 2/2 done: mean S {two['init']['S']:.4f} -> {two['refined']['S']:.4f} after SA-LMPE" in out
     n1, n2 = one["n_images"], two["n_images"]
     assert agg["n_images"] == agg["refined"]["n_images"] == agg["init"]["n_images"] == n1 + n2
     np.testing.assert_allclose(agg["refined"]["S"], one["refined"]["S"] + n2 / (n1 + n2))
