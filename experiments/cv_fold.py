@@ -366,16 +366,16 @@ REFINE_BATCH_MULTIPLE = 8
 
 def refined_poses(cfg: Config, camera, points: np.ndarray, init: PnPInit, conf: np.ndarray, depth: np.ndarray,
                   uv: np.ndarray) -> dict[str, np.ndarray]:
-    """SA-LMPE's result as arrays, and ``box_fitted``: SA-LMPE on the landmarks RANSAC chose
-    (one candidate each; pose.refine_from_inliers: its consensus set) with their confidences
-    ``conf``, from its pose, within the depths ``depth`` the boxes allow; then the invalid
-    poses whose translation pose.box_fallback_iou takes from the box of the landmarks ``uv``
-    (the decoder's point per landmark, (B, N, 2))."""
+    """SA-LMPE's result as arrays, ``box_fitted`` and ``points2d``: SA-LMPE on the landmarks
+    RANSAC chose (one candidate each, ``points2d``; pose.refine_from_inliers: its consensus
+    set) with their confidences ``conf``, from its pose, within the depths ``depth`` the boxes
+    allow; then the invalid poses whose translation pose.box_fallback_iou takes from the box of
+    the landmarks ``uv`` (the decoder's point per landmark, (B, N, 2))."""
     corr = Correspondences.create(init.refinement_points(cfg.pose), points, camera, init.q, init.t, conf, depth)
     # Padded (copies of the last image; each image is refined as if alone): held-out folds a
     # few unreadable images apart, and predict_test's split, then share one compilation.
     padded = salmpe(pad_batch(corr, REFINE_BATCH_MULTIPLE), config=cfg.pose)
-    out = {k: np.asarray(v)[: corr.batch] for k, v in padded._asdict().items()}
+    out = {k: np.asarray(v)[: corr.batch] for k, v in padded._asdict().items()} | {"points2d": init.points2d}
     out["t"], out["box_fitted"] = box_fallback(out["q"], out["t"], out["valid"], points, uv, camera,
                                                cfg.landmarks.margin, cfg.pose.box_fallback_iou)
     return out
@@ -453,8 +453,10 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, m
         "landmarks_chosen": _landmark_error(truth, held, init["points2d"], valid),
         "init": pose_report(q_gt, t_gt, init["q"][valid], init["t"][valid]),
         "refined": pose_report(q_gt, t_gt, ref["q"][valid], ref["t"][valid]),
-        # (On poses the vote took from a view voter, its inlier mask over the pooled points.)
-        "outliers_per_image": outliers_per_image(init["points2d"], ref["inliers"], valid),
+        # Each pose's own points (a view voter's where the vote took its pose; the init's in
+        # runs from before refined.npz stored them).
+        "outliers_per_image": outliers_per_image(ref["points2d"] if "points2d" in ref else init["points2d"],
+                                                 ref["inliers"], valid),
         # Invalid poses are scored as they are (the challenge scores every image): counted here.
         "invalid_poses": int((~ref["valid"][valid]).sum()),
         # Of those, the ones whose translation pose.box_fallback_iou fitted to the landmarks' box

@@ -100,6 +100,12 @@ def test_resumes_at_the_stage_it_reached(killed_then_resumed, capsys):
         readable = f["valid"]
     with np.load(tmp / "run" / "refined.npz") as f:
         vote_q, weight, pick, q = f["vote_q"], f["vote_weight"], f["vote_choice"], f["q"]
+        points2d, inliers = f["points2d"], f["inliers"]
+    with np.load(tmp / "run" / "init.npz") as f:
+        # The pooled poses' points are RANSAC's; a voted pose's are its voter's own.
+        np.testing.assert_array_equal(points2d[pick == 0], f["points2d"][pick == 0])
+    outliers = (np.all(np.isfinite(points2d), -1) & ~inliers)[readable].sum(1).mean()
+    assert metrics["outliers_per_image"] == pytest.approx(outliers)
     assert vote_q.shape == (len(choice), 3, 4) and np.all(weight[:, 0] == 11) and np.all(weight[:, 1:] <= 11)
     np.testing.assert_array_equal(pick, attitude_vote(jnp.asarray(vote_q), jnp.asarray(weight), 0.3))
     np.testing.assert_array_equal(q, vote_q[np.arange(len(q)), pick])
@@ -183,6 +189,36 @@ def test_the_refine_stage_votes_only_where_the_config_asks(killed_then_resumed, 
     with np.load(tmp_path / "refined.npz") as pooled, np.load(run / "refined.npz") as voted:
         assert "vote_choice" not in pooled.files and "voted" not in summary
         np.testing.assert_array_equal(pooled["q"], voted["vote_q"][:, 0])
+
+
+def test_a_voted_pose_carries_its_voters_points(killed_then_resumed, monkeypatch):
+    """Where the vote takes a view voter's pose, every array of it is that voter's: its
+    RANSAC's points (which metrics.json's outlier count reads), its inliers and its pose."""
+    from jaxpose.config import load_config
+    from jaxpose.data import open_training_split
+    from jaxpose.landmarks import read_landmarks
+
+    tmp, args, _, _ = killed_then_resumed
+    run = tmp / "run"
+    if not (run / "refined.npz").exists():
+        assert cv_fold.main(args) == 0
+    cfg = load_config(args[1], [])
+    ds = open_training_split(cfg.data)
+    points = np.asarray(read_landmarks(run / "landmarks.json").points)
+    with np.load(run / "refined.npz") as f:
+        pooled = {k: f[k] for k in f.files if not k.startswith("vote_")}
+    with np.load(run / "landmarks_pred.npz") as f:
+        voter_uv, voter_conf = f["voter_uv"], f["voter_confidence"]
+    boxes = cv_fold.crop_boxes(run)
+    monkeypatch.setattr(cv_fold, "attitude_vote", lambda q, w, tol: np.full(len(q), 2))  # the second voter
+    out = cv_fold.voted_poses(cfg, ds.camera, points, pooled, voter_uv, voter_conf, boxes)
+    init, conf, depth = cv_fold.initial_poses(cfg, ds.camera, points, voter_uv[:, 1], voter_conf[:, 1], boxes)
+    alone = cv_fold.refined_poses(cfg, ds.camera, points, init, conf, depth, voter_uv[:, 1, :, 0])
+    assert set(out) == set(pooled) | {"vote_choice", "vote_q", "vote_weight"}
+    for k in pooled:
+        np.testing.assert_array_equal(out[k], alone[k], err_msg=k)
+    np.testing.assert_array_equal(out["points2d"], init.points2d)
+    assert not np.array_equal(out["points2d"], pooled["points2d"])
 
 
 @pytest.mark.parametrize("windows, checked", [("[]", None), ("[[96, 64]]", [0, 2])])
