@@ -599,16 +599,21 @@ def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True, toget
 
 
 def _check_run_config(cfg: Config, run_dir: Path) -> None:
-    """A run folder belongs to one config: continuing it under another is refused."""
+    """A run folder belongs to one config: continuing it under another is refused. Runtime
+    settings (jaxpose.train.config.RUNTIME_FIELDS) may change; config.json then records the
+    new ones, which the stages still to run use."""
     path = run_dir / "config.json"
-    current = config_to_dict(cfg)
+    current = json.loads(json.dumps(config_to_dict(cfg)))
     if not path.exists():
         atomic_write_json(path, current)
         return
     saved = json.loads(path.read_text())
-    diff = config_differences(saved, json.loads(json.dumps(current)))
+    diff = config_differences(saved, current)
     if diff:
         raise JaxposeInputError(f"{run_dir} was run with another config ({', '.join(diff)}); use another --out")
+    if saved != current:
+        _log.info("%s: runtime settings changed since its first run; config.json now records this run's", path)
+        atomic_write_json(path, current)
 
 
 def run_all(cfg: Config, run_dir: Path, progress: bool = True, together: bool = True) -> dict:

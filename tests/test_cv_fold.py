@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from experiments import cv_fold
+from jaxpose.errors import JaxposeInputError
 from jaxpose.pose.vote import attitude_vote
 
 TINY_NET = "{width: 8, stage1_planes: 8, stage1_blocks: 1, stage_modules: [1, 1], stage_blocks: [1, 1], head: quarter}"
@@ -387,6 +388,27 @@ def test_bad_fold_is_an_error_before_anything_runs(tmp_path, fold, capsys):
     assert cv_fold.main(args) == 2
     assert "--fold" in capsys.readouterr().err
     assert not (tmp_path / "synthetic").exists()
+
+
+def test_a_run_folder_keeps_its_config_but_records_new_runtime_settings(tmp_path):
+    """A setting that decides a model or a pose is refused in a folder run under another value,
+    naming it; a runtime setting (here the view voters) is taken, and config.json records it."""
+    import dataclasses
+
+    from jaxpose.config import load_config
+
+    cfg = load_config(str(cv_fold.QUICK_CONFIG), ["heatmaps.view_voters=false"])
+    cv_fold._check_run_config(cfg, tmp_path)
+    first = (tmp_path / "config.json").read_text()
+    cv_fold._check_run_config(cfg, tmp_path)
+    assert (tmp_path / "config.json").read_text() == first
+    other = dataclasses.replace(cfg, pose=dataclasses.replace(cfg.pose, ransac_reproj_px=2.0))
+    with pytest.raises(JaxposeInputError, match="pose.ransac_reproj_px: checkpoint has 3.0, this run has 2.0"):
+        cv_fold._check_run_config(other, tmp_path)
+    assert (tmp_path / "config.json").read_text() == first
+    voting = dataclasses.replace(cfg, heatmaps=dataclasses.replace(cfg.heatmaps, view_voters=True))
+    cv_fold._check_run_config(voting, tmp_path)
+    assert json.loads((tmp_path / "config.json").read_text())["heatmaps"]["view_voters"] is True
 
 
 def test_missing_annotations_stop_before_training(tmp_path, capsys):
