@@ -532,8 +532,8 @@ def write_report(run_dir: Path, metrics: dict, title: str) -> None:
             tables.table1(metrics),
             tables.box_line(metrics),
             tables.landmark_line(metrics),
-            "## Figures",
-            figs,
+            *(["## Per fold", tables.per_fold_table(metrics["per_fold"])] if "per_fold" in metrics else []),
+            *(["## Figures", figs] if figs else []),
             "## Time per stage",
             tables.timings_table(metrics["timings_s"]),
         ]

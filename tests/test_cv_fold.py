@@ -472,3 +472,8 @@ def test_fold_all_pools_the_folds_images(killed_then_resumed, tmp_path, monkeypa
     assert json.loads((tmp_path / "all" / "metrics.json").read_text())["n_images"] == n1 + n2
     report = (tmp_path / "all" / "report.md").read_text()
     assert f"after the landmark net's check (8 switched) {agg['detection_checked']['iou_mean']:.3f}" in report
+    # One row per fold, the second with its own S and the image count.
+    rows = [line for line in report.splitlines() if line.startswith(("| 1 |", "| 2 |"))]
+    assert len(rows) == 2 and rows[1].startswith(f"| 2 | {n2} |")
+    assert f"{two['init']['S']:.4f} → {two['refined']['S']:.4f}" in rows[1] and "0.600 (0.0%)" in rows[1]
+    assert "## Figures" not in report  # the aggregate has none

@@ -82,6 +82,27 @@ def landmark_line(metrics: dict) -> str:
     return line + "."
 
 
+def per_fold_table(per_fold: list[dict]) -> str:
+    """Markdown: one row per fold of a cross-validation (its metrics.json), the spread behind
+    the pooled numbers."""
+    def iou(d: dict | None) -> str:
+        return "–" if d is None else f"{d['iou_mean']:.3f} ({100 * d['iou_below_half']:.1f}%)"
+
+    lines = [
+        "| fold | images | top box IoU (under 0.5) | checked box IoU (under 0.5) | mean S, RANSAC → SA-LMPE "
+        "| median S | median E_R (deg) | invalid poses | voted | stages (min) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for m in per_fold:
+        lines.append(
+            f"| {m['fold']} | {m['n_images']} | {iou(m['detection'])} | {iou(m.get('detection_checked'))} "
+            f"| {m['init']['S']:.4f} → {m['refined']['S']:.4f} | {m['refined']['S_median']:.4f} "
+            f"| {m['refined']['E_R_deg_median']:.2f} | {m['invalid_poses']} | {m.get('voted', 0)} "
+            f"| {sum(m['timings_s'].values()) / 60:.1f} |"
+        )
+    return "\n".join(lines)
+
+
 def timings_table(timings: dict[str, float]) -> str:
     lines = ["| stage | seconds |", "| --- | --- |"]
     lines += [f"| {k} | {v:.1f} |" for k, v in timings.items()]
