@@ -623,7 +623,7 @@ def run_all(cfg: Config, run_dir: Path, progress: bool = True, together: bool = 
         per_fold.append(run_fold(cfg, f, run_dir / f"fold{f}", progress, together, label=label))
         if distributed.is_writer():
             m = per_fold[-1]
-            print(f"{label}done: mean S {m['init']['S']:.4f} -> {m['refined']['S']:.4f} after SA-LMPE, "
+            print(f"{label}done: mean S {m['init']['S']:.4f} (RANSAC) -> {m['refined']['S']:.4f} (refined), "
                   f"{m['n_images']} images, {sum(m['timings_s'].values()) / 60:.1f} min of stages")
     n = np.array([m["n_images"] for m in per_fold], float)
 

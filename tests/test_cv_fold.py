@@ -462,7 +462,7 @@ def test_fold_all_pools_the_folds_images(killed_then_resumed, tmp_path, monkeypa
     agg = cv_fold.run_all(load_config(None, ["data.n_folds=2"]), tmp_path / "all", progress=False)
     assert labels == ["fold 1/2 ", "fold 2/2 "]
     out = capsys.readouterr().out
-    assert f"fold 2/2 done: mean S {two['init']['S']:.4f} -> {two['refined']['S']:.4f} after SA-LMPE" in out
+    assert f"fold 2/2 done: mean S {two['init']['S']:.4f} (RANSAC) -> {two['refined']['S']:.4f} (refined)" in out
     n1, n2 = one["n_images"], two["n_images"]
     assert agg["n_images"] == agg["refined"]["n_images"] == agg["init"]["n_images"] == n1 + n2
     np.testing.assert_allclose(agg["refined"]["S"], one["refined"]["S"] + n2 / (n1 + n2))
