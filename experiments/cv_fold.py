@@ -462,7 +462,9 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, m
         # Of those, the ones whose translation pose.box_fallback_iou fitted to the landmarks' box
         # (0 in runs from before it).
         "box_fitted": int(ref["box_fitted"][valid].sum()) if "box_fitted" in ref else 0,
-        # The poses a view voter's replaced in the attitude vote (heatmaps.view_voters; 0 without).
+        # Whether "refined" is the attitude vote's pose (heatmaps.view_voters), and how many
+        # poses a view voter's replaced there (0 without the vote).
+        "vote": "vote_choice" in ref,
         "voted": int((ref["vote_choice"][valid] > 0).sum()) if "vote_choice" in ref else 0,
         "lm_converged_rate": float(ref["lm_converged"][valid].mean()),
         "init_valid_rate": float(init["valid"][valid].mean()),
@@ -648,6 +650,7 @@ def run_all(cfg: Config, run_dir: Path, progress: bool = True, together: bool = 
         "outliers_per_image": float((n * [m["outliers_per_image"] for m in per_fold]).sum() / n.sum()),
         "invalid_poses": int(sum(m["invalid_poses"] for m in per_fold)),
         "box_fitted": int(sum(m.get("box_fitted", 0) for m in per_fold)),
+        "vote": any(m.get("vote", False) for m in per_fold),
         "voted": int(sum(m.get("voted", 0) for m in per_fold)),
         "timings_s": {k: float(sum(m["timings_s"][k] for m in per_fold)) for k in per_fold[0]["timings_s"]},
     }

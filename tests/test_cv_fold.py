@@ -1,5 +1,7 @@
 """experiments.cv_fold end to end on a tiny config: every stage, the report, resume after a kill."""
 
+import contextlib
+import io
 import json
 import textwrap
 import time
@@ -13,6 +15,7 @@ import pytest
 from experiments import cv_fold
 from jaxpose.errors import JaxposeInputError
 from jaxpose.pose.vote import attitude_vote
+from jaxpose.report import tables
 
 TINY_NET = "{width: 8, stage1_planes: 8, stage1_blocks: 1, stage_modules: [1, 1], stage_blocks: [1, 1], head: quarter}"
 TINY_TRAIN = "{epochs: 1, batch_size: 4, lr_step_epochs: [], workers: 2, checkpoint_every: 100}"
@@ -68,14 +71,17 @@ def killed_then_resumed(tmp_path_factory):
         cv_fold.stage_init = original
     stages_after_kill = json.loads((tmp / "run" / "stages.json").read_text())
     ckpt_files = sorted(p.stat().st_mtime_ns for p in (tmp / "run" / "detector").rglob("*") if p.is_file())
-    return tmp, args, stages_after_kill, ckpt_files
+    # Resumed here, not in a test, so that every test sees the finished run whatever ran before it.
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = cv_fold.main(args)
+    return tmp, args, stages_after_kill, ckpt_files, code, out.getvalue()
 
 
-def test_resumes_at_the_stage_it_reached(killed_then_resumed, capsys):
-    tmp, args, stages_after_kill, ckpt_files = killed_then_resumed
+def test_resumes_at_the_stage_it_reached(killed_then_resumed):
+    tmp, args, stages_after_kill, ckpt_files, code, out = killed_then_resumed
     assert list(stages_after_kill) == ["data", "landmarks", "ground_truth", "detector", "landmark_net"]
-    assert cv_fold.main(args) == 0
-    out = capsys.readouterr().out
+    assert code == 0
     for stage in stages_after_kill:
         assert f"{stage}: done earlier" in out
     assert "init: done earlier" not in out
@@ -116,9 +122,7 @@ def test_resumes_at_the_stage_it_reached(killed_then_resumed, capsys):
 
 
 def test_metrics_report_and_figures(killed_then_resumed):
-    tmp, args, _, _ = killed_then_resumed
-    if not (tmp / "run" / "metrics.json").exists():
-        assert cv_fold.main(args) == 0
+    tmp, args, *_ = killed_then_resumed
     m = json.loads((tmp / "run" / "metrics.json").read_text())
     # 32 training images: a sixth of each half is 6, less the unreadable one.
     assert m["fold"] == 2 and m["n_images"] == 5 and m["skipped_images"] == 1
@@ -134,6 +138,9 @@ def test_metrics_report_and_figures(killed_then_resumed):
     assert len(m["scores_over_rounds"]["S"]) == 1 + 10  # the initial pose, then each round
     report = (tmp / "run" / "report.md").read_text()
     assert "| Mean E_R (deg) |" in report and "paper, CV on real SPEED" in report
+    # The tiny config's view voters vote: the refined column says so; without the vote it is SA-LMPE's.
+    assert m["vote"] is True and "| metric | RANSAC init | SA-LMPE, then the vote |" in report
+    assert "| metric | RANSAC init | SA-LMPE |" in tables.table1({**m, "vote": False})
     assert "(1 unreadable, skipped)" in report
     # Invalid poses are counted and, like the challenge, scored with the others (the next test).
     assert 0 <= m["invalid_poses"] <= m["n_images"] and 0 <= m["lm_converged_rate"] <= 1
@@ -146,7 +153,7 @@ def test_metrics_report_and_figures(killed_then_resumed):
 
 def test_refined_poses_score_against_the_labels(killed_then_resumed):
     """metrics.json's refined S is the score of the poses in refined.npz (not a copy of init)."""
-    tmp, _, _, _ = killed_then_resumed
+    tmp, *_ = killed_then_resumed
     from jaxpose.data import fold_indices, open_split
     from jaxpose.metrics import pose_report
 
@@ -177,10 +184,8 @@ def test_the_refine_stage_votes_only_where_the_config_asks(killed_then_resumed, 
     from jaxpose.data import open_training_split
     from jaxpose.landmarks import read_landmarks
 
-    tmp, args, _, _ = killed_then_resumed
+    tmp, args, *_ = killed_then_resumed
     run = tmp / "run"
-    if not (run / "refined.npz").exists():
-        assert cv_fold.main(args) == 0
     for name in ("init.npz", "landmarks_pred.npz"):
         shutil.copy(run / name, tmp_path)
     cfg = load_config(args[1], [])
@@ -199,10 +204,8 @@ def test_a_voted_pose_carries_its_voters_points(killed_then_resumed, monkeypatch
     from jaxpose.data import open_training_split
     from jaxpose.landmarks import read_landmarks
 
-    tmp, args, _, _ = killed_then_resumed
+    tmp, args, *_ = killed_then_resumed
     run = tmp / "run"
-    if not (run / "refined.npz").exists():
-        assert cv_fold.main(args) == 0
     cfg = load_config(args[1], [])
     ds = open_training_split(cfg.data)
     points = np.asarray(read_landmarks(run / "landmarks.json").points)
@@ -230,7 +233,7 @@ def test_a_resume_checks_the_stored_boxes_its_settings_ask_for(killed_then_resum
     alone, nothing: the first crops are the detector's top boxes."""
     import shutil
 
-    tmp, args, _, _ = killed_then_resumed
+    tmp, args, *_ = killed_then_resumed
     run = tmp_path / "run"
     shutil.copytree(tmp / "run", run)
     stages = json.loads((run / "stages.json").read_text())
@@ -312,7 +315,7 @@ def test_the_net_trained_beside_the_detector_is_the_one_trained_alone(killed_the
     import subprocess
     import sys
 
-    tmp, args, _, _ = killed_then_resumed
+    tmp, args, *_ = killed_then_resumed
     flags = os.environ.get("XLA_FLAGS", "").replace("--xla_cpu_use_fusion_emitters=false", "")
     proc = subprocess.run([sys.executable, "-c", BESIDE_THEN_ALONE, args[1], str(tmp / "run"), str(tmp_path)],
                           capture_output=True, text=True, env={**os.environ, "XLA_FLAGS": flags}, timeout=600)
@@ -335,7 +338,7 @@ def test_an_ensemble_of_one_net_twice_predicts_as_the_net(killed_then_resumed, t
     from jaxpose.data import fold_indices, open_training_split
     from jaxpose.landmarks import read_landmarks
 
-    tmp, args, _, _ = killed_then_resumed
+    tmp, args, *_ = killed_then_resumed
     run = tmp / "run"  # the landmark_net stage finished before the kill
     cfg = load_config(args[1], [])
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, fold=2),
@@ -423,9 +426,7 @@ def test_predict_test_writes_and_scores_the_submission(killed_then_resumed):
     from experiments import predict_test
     from jaxpose.metrics import read_submission
 
-    tmp, args, _, _ = killed_then_resumed
-    if not (tmp / "run" / "metrics.json").exists():
-        assert cv_fold.main(args) == 0
+    tmp, args, *_ = killed_then_resumed
     assert predict_test.main(["--run", str(tmp / "run")]) == 0
     rows = read_submission(tmp / "run" / "submission.csv")
     test = json.loads((tmp / "synthetic" / "test.json").read_text())

@@ -27,8 +27,8 @@ def _f(x, digits: int = 4) -> str:
 
 
 def table1(metrics: dict) -> str:
-    """Markdown: the paper's Table 1 rows for this fold (RANSAC init and SA-LMPE) and the
-    paper's CV numbers on real SPEED."""
+    """Markdown: the paper's Table 1 rows for this fold (RANSAC init and SA-LMPE, then the
+    view voters' attitude vote where it ran) and the paper's CV numbers on real SPEED."""
     det, init, ref = metrics["detection"], metrics["init"], metrics["refined"]
     # The detector's box, then (where measured) the box of the re-cropped landmarks.
     box = metrics.get("detection_refined", det)
@@ -48,7 +48,7 @@ def table1(metrics: dict) -> str:
         ("Outliers removed per image", None, metrics["outliers_per_image"], PAPER_CV["outliers_per_image"]),
     ]
     lines = [
-        "| metric | RANSAC init | SA-LMPE | paper, CV on real SPEED |",
+        f"| metric | RANSAC init | {'SA-LMPE, then the vote' if metrics.get('vote') else 'SA-LMPE'} | paper, CV on real SPEED |",
         "| --- | --- | --- | --- |",
     ]
     for name, a, b, paper in rows:
@@ -89,7 +89,7 @@ def per_fold_table(per_fold: list[dict]) -> str:
         return "–" if d is None else f"{d['iou_mean']:.3f} ({100 * d['iou_below_half']:.1f}%)"
 
     lines = [
-        "| fold | images | top box IoU (under 0.5) | checked box IoU (under 0.5) | mean S, RANSAC → SA-LMPE "
+        "| fold | images | top box IoU (under 0.5) | checked box IoU (under 0.5) | mean S, RANSAC → refined "
         "| median S | median E_R (deg) | invalid poses | voted | stages (min) |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
