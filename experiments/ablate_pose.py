@@ -160,7 +160,8 @@ def evaluate(run: Run, uv, conf, valid, pose_cfg=None, schedule=None) -> dict:
     """Landmark error, RANSAC and SA-LMPE scores of held-out landmarks."""
     pose_cfg = pose_cfg or run.cfg.pose
     init = ransac_pnp(uv, run.points, run.ds.camera.K, run.ds.camera.dist, conf, pose_cfg)
-    corr = Correspondences.create(init.refinement_points(pose_cfg), run.points, run.ds.camera, init.q, init.t, conf)
+    seen = init.refinement_points(pose_cfg)
+    corr = Correspondences.create(seen, run.points, run.ds.camera, init.q, init.t, conf)
     res = salmpe(corr, schedule, config=pose_cfg)
     err = landmark_errors(run.truth, run.held, uv, valid)
     return {
@@ -168,7 +169,7 @@ def evaluate(run: Run, uv, conf, valid, pose_cfg=None, schedule=None) -> dict:
         "landmark_px_median": err["median_px"],
         "init": score_poses(run, init.q, init.t, valid),
         "refined": score_poses(run, np.asarray(res.q), np.asarray(res.t), valid),
-        "outliers_per_image": cv_fold.outliers_per_image(uv, res.inliers, valid),
+        "outliers_per_image": cv_fold.outliers_per_image(np.all(np.isfinite(seen), -1), res.inliers, valid),
     }
 
 
@@ -230,7 +231,7 @@ def part_refinement(run: Run, settings: AblationConfig, progress: bool) -> dict:
     def refined(cfg, schedule=None) -> dict:
         res = salmpe(corr, schedule, config=cfg)
         return {**score_poses(run, np.asarray(res.q), np.asarray(res.t), valid),
-                "outliers_per_image": cv_fold.outliers_per_image(uv, res.inliers, valid)}
+                "outliers_per_image": cv_fold.outliers_per_image(np.all(np.isfinite(uv), -1), res.inliers, valid)}
 
     out = {"RANSAC PnP only": score_poses(run, init["q"], init["t"], valid)}
     out.update({name: refined(cfg) for name, cfg in variants.items()})

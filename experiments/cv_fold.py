@@ -64,7 +64,7 @@ from experiments.cli import parse_args, run_and_report
 from jaxpose import distributed
 from jaxpose.config import Config, add_config_arguments, config_to_dict, load_config
 from jaxpose.data import fold_indices, open_training_split
-from jaxpose.data.synthetic import write_dataset
+from jaxpose.data.synthetic import SYNTHETIC_LAST_FILE, SYNTHETIC_META, write_dataset
 from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry import project
 from jaxpose.io import atomic_write, atomic_write_json, atomic_write_text
@@ -120,7 +120,10 @@ def check_config(cfg: Config, fold: int) -> None:
 
 def stage_data(cfg: Config, progress: bool) -> dict:
     root = Path(cfg.data.root)
-    if root.exists():
+    # A folder without the generator's metadata (real SPEED) is used as it is; a synthetic set
+    # is whole once its last file, the annotations, is written, else a kill interrupted it
+    # and write_dataset finishes it (the images on disk are kept).
+    if root.exists() and (not (root / SYNTHETIC_META).exists() or (root / SYNTHETIC_LAST_FILE).exists()):
         return {"generated": False, "root": str(root)}
     s = cfg.synthetic
     summary = write_dataset(root, n=s.n, seed=s.seed, scale=s.scale, progress=progress)
@@ -366,16 +369,20 @@ REFINE_BATCH_MULTIPLE = 8
 
 def refined_poses(cfg: Config, camera, points: np.ndarray, init: PnPInit, conf: np.ndarray, depth: np.ndarray,
                   uv: np.ndarray) -> dict[str, np.ndarray]:
-    """SA-LMPE's result as arrays, ``box_fitted`` and ``points2d``: SA-LMPE on the landmarks
-    RANSAC chose (one candidate each, ``points2d``; pose.refine_from_inliers: its consensus
-    set) with their confidences ``conf``, from its pose, within the depths ``depth`` the boxes
-    allow; then the invalid poses whose translation pose.box_fallback_iou takes from the box of
-    the landmarks ``uv`` (the decoder's point per landmark, (B, N, 2))."""
-    corr = Correspondences.create(init.refinement_points(cfg.pose), points, camera, init.q, init.t, conf, depth)
+    """SA-LMPE's result as arrays, with ``box_fitted``, ``points2d``, ``refined_from`` and
+    ``start_q`` / ``start_t``: SA-LMPE on the landmarks RANSAC chose (one candidate each,
+    ``points2d``; pose.refine_from_inliers: its consensus set, ``refined_from`` (B, N) the
+    points SA-LMPE saw) with their confidences ``conf``, from its pose (``start_*``), within
+    the depths ``depth`` the boxes allow; then the invalid poses whose translation
+    pose.box_fallback_iou takes from the box of the landmarks ``uv`` (the decoder's point per
+    landmark, (B, N, 2))."""
+    seen = init.refinement_points(cfg.pose)
+    corr = Correspondences.create(seen, points, camera, init.q, init.t, conf, depth)
     # Padded (copies of the last image; each image is refined as if alone): held-out folds a
     # few unreadable images apart, and predict_test's split, then share one compilation.
     padded = salmpe(pad_batch(corr, REFINE_BATCH_MULTIPLE), config=cfg.pose)
-    out = {k: np.asarray(v)[: corr.batch] for k, v in padded._asdict().items()} | {"points2d": init.points2d}
+    out = {k: np.asarray(v)[: corr.batch] for k, v in padded._asdict().items()} | {
+        "points2d": init.points2d, "refined_from": np.all(np.isfinite(seen), -1), "start_q": init.q, "start_t": init.t}
     out["t"], out["box_fitted"] = box_fallback(out["q"], out["t"], out["valid"], points, uv, camera,
                                                cfg.landmarks.margin, cfg.pose.box_fallback_iou)
     return out
@@ -449,14 +456,20 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, m
         # (heatmaps.recrop passes, each cropped on the previous one's box).
         "detection_refined": iou_report(truth.boxes[held][valid], np.asarray(landmark_boxes(jnp.asarray(lmp["uv"]), ds.camera, margin))[valid]),
         "landmarks": _landmark_error(truth, held, lmp["uv"], valid),
-        # The points SA-LMPE refines: one candidate per landmark, chosen by RANSAC.
-        "landmarks_chosen": _landmark_error(truth, held, init["points2d"], valid),
+        # The points SA-LMPE refines: one candidate per landmark, chosen by RANSAC (a view
+        # voter's where the vote took its pose; the pooled RANSAC's in runs from before
+        # refined.npz stored them).
+        "landmarks_chosen": _landmark_error(truth, held, ref["points2d"] if "points2d" in ref else init["points2d"], valid),
         "init": pose_report(q_gt, t_gt, init["q"][valid], init["t"][valid]),
         "refined": pose_report(q_gt, t_gt, ref["q"][valid], ref["t"][valid]),
-        # Each pose's own points (a view voter's where the vote took its pose; the init's in
-        # runs from before refined.npz stored them).
-        "outliers_per_image": outliers_per_image(ref["points2d"] if "points2d" in ref else init["points2d"],
-                                                 ref["inliers"], valid),
+        # The paper's count: points SA-LMPE itself removed of those it refined from (absent in
+        # runs from before refined.npz stored them) ...
+        **({"outliers_per_image": outliers_per_image(ref["refined_from"], ref["inliers"], valid)}
+           if "refined_from" in ref else {}),
+        # ... and every usable point the final pose leaves out: with pose.refine_from_inliers,
+        # RANSAC's outliers too (each pose's own points: a view voter's where the vote took it).
+        "excluded_per_image": outliers_per_image(
+            np.all(np.isfinite(ref["points2d"] if "points2d" in ref else init["points2d"]), -1), ref["inliers"], valid),
         # Invalid poses are scored as they are (the challenge scores every image): counted here.
         "invalid_poses": int((~ref["valid"][valid]).sum()),
         # Of those, the ones whose translation pose.box_fallback_iou fitted to the landmarks' box
@@ -471,9 +484,9 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, m
     }
 
 
-def outliers_per_image(uv: np.ndarray, inliers: np.ndarray, valid: np.ndarray) -> float:
-    """Usable (finite) points SA-LMPE removed, per readable image."""
-    return float((np.all(np.isfinite(uv), -1) & ~np.asarray(inliers))[valid].sum(1).mean())
+def outliers_per_image(used: np.ndarray, inliers: np.ndarray, valid: np.ndarray) -> float:
+    """Points of ``used`` (B, N) outside ``inliers`` (B, N), per readable image (``valid``)."""
+    return float((np.asarray(used) & ~np.asarray(inliers))[valid].sum(1).mean())
 
 
 def stage_score(fold, run_dir, truth, held, ds, margin: float) -> dict:
@@ -501,12 +514,15 @@ def stage_report(run_dir, truth, held, ds, points, rng_seed: int = 0) -> dict:
     figures.error_histograms(
         {
             "RANSAC init": _reprojection_errors(init["points2d"][valid], points, init["q"][valid], init["t"][valid], ds.camera),
-            "SA-LMPE": _reprojection_errors(init["points2d"][valid], points, ref["q"][valid], ref["t"][valid], ds.camera),
+            "SA-LMPE": _reprojection_errors(ref["points2d"][valid] if "points2d" in ref else init["points2d"][valid],
+                                            points, ref["q"][valid], ref["t"][valid], ds.camera),
         },
         fig_dir / "reprojection_errors.png",
     )
     q_gt, t_gt = ds.q[held][valid], ds.t[held][valid]
-    rounds = [pose_report(q_gt, t_gt, init["q"][valid], init["t"][valid])]
+    # Each pose's own start: a view voter's RANSAC pose where the vote took its refinement.
+    start = (ref["start_q"], ref["start_t"]) if "start_q" in ref else (init["q"], init["t"])
+    rounds = [pose_report(q_gt, t_gt, start[0][valid], start[1][valid])]
     rounds += [pose_report(q_gt, t_gt, ref["round_q"][valid, r], ref["round_t"][valid, r]) for r in range(ref["round_q"].shape[1])]
     returned = pose_report(q_gt, t_gt, ref["q"][valid], ref["t"][valid])
     keys = ("S_R", "S_T", "S")
@@ -647,7 +663,10 @@ def run_all(cfg: Config, run_dir: Path, progress: bool = True, together: bool = 
         },
         **({"boxes_switched": int(sum(m["boxes_switched"] for m in per_fold))}
            if all("boxes_switched" in m for m in per_fold) else {}),
-        "outliers_per_image": float((n * [m["outliers_per_image"] for m in per_fold]).sum() / n.sum()),
+        **{k: float((n * [m[k] for m in per_fold]).sum() / n.sum())
+           for k in ("outliers_per_image", "excluded_per_image", "lm_converged_rate", "init_valid_rate")
+           if all(k in m for m in per_fold)},
+        "skipped_images": int(sum(m.get("skipped_images", 0) for m in per_fold)),
         "invalid_poses": int(sum(m["invalid_poses"] for m in per_fold)),
         "box_fitted": int(sum(m.get("box_fitted", 0) for m in per_fold)),
         "vote": any(m.get("vote", False) for m in per_fold),

@@ -21,6 +21,7 @@ import numpy as np
 from experiments.cli import parse_args, run_and_report
 from jaxpose.config import add_config_arguments, load_config
 from jaxpose.data import open_split, train_split
+from jaxpose.data.synthetic import SYNTHETIC_META
 from jaxpose.errors import JaxposeInputError
 from jaxpose.landmarks import read_annotations, triangulate, write_landmarks
 
@@ -63,7 +64,7 @@ def run(cfg, out: Path) -> dict:
         "rms_px_max": float(np.max(lm.rms_px)),
     }
     # A synthetic set records the model it was rendered from: report how close we came.
-    meta = root / "synthetic_meta.json"
+    meta = root / SYNTHETIC_META
     if meta.is_file():
         model = np.asarray(json.loads(meta.read_text()).get("landmarks_m", []), dtype=np.float64)
         if model.shape == lm.points.shape:

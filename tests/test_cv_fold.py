@@ -13,7 +13,9 @@ import numpy as np
 import pytest
 
 from experiments import cv_fold
+from jaxpose.config import load_config
 from jaxpose.errors import JaxposeInputError
+from jaxpose.pose.ransac import PnPInit
 from jaxpose.pose.vote import attitude_vote
 from jaxpose.report import tables
 
@@ -38,8 +40,9 @@ def tiny_args(tmp_path, root):
                 f"detector: {{input_size: 64, input_height: 32, test_windows: [[96, 64]], loss: softmax_kl, "
                 f"box_candidates: 2, model: {TINY_NET}, "
                 f"train: {TINY_TRAIN}}}",
-                # The quick config's fallback for invalid poses (one-epoch nets give many).
-                "pose: {max_lm_steps: 3, box_fallback_iou: 0.8}",
+                # The quick config's fallback for invalid poses (one-epoch nets give many), and
+                # its SA-LMPE from RANSAC's consensus set.
+                "pose: {max_lm_steps: 3, box_fallback_iou: 0.8, refine_from_inliers: true}",
             ]
         )
     )
@@ -107,18 +110,53 @@ def test_resumes_at_the_stage_it_reached(killed_then_resumed):
         readable = f["valid"]
     with np.load(tmp / "run" / "refined.npz") as f:
         vote_q, weight, pick, q = f["vote_q"], f["vote_weight"], f["vote_choice"], f["q"]
-        points2d, inliers = f["points2d"], f["inliers"]
+        points2d, inliers, seen, start_q = f["points2d"], f["inliers"], f["refined_from"], f["start_q"]
     with np.load(tmp / "run" / "init.npz") as f:
-        # The pooled poses' points are RANSAC's; a voted pose's are its voter's own.
+        # The pooled poses' points and start are RANSAC's; a voted pose's are its voter's own.
         np.testing.assert_array_equal(points2d[pick == 0], f["points2d"][pick == 0])
-    outliers = (np.all(np.isfinite(points2d), -1) & ~inliers)[readable].sum(1).mean()
-    assert metrics["outliers_per_image"] == pytest.approx(outliers)
+        np.testing.assert_array_equal(start_q[pick == 0], f["q"][pick == 0])
+        init = PnPInit(**{k: f[k] for k in PnPInit._fields})
+    # SA-LMPE refined from RANSAC's consensus set (pose.refine_from_inliers) where RANSAC's pose
+    # is valid: the paper's outlier count is of the points it removed from those, the other
+    # count of every usable point the pose leaves out.
+    pose_cfg = load_config(args[1], []).pose
+    np.testing.assert_array_equal(seen[pick == 0], np.all(np.isfinite(init.refinement_points(pose_cfg)), -1)[pick == 0])
+    assert not (inliers & ~seen).any()
+    excluded = (np.all(np.isfinite(points2d), -1) & ~inliers)[readable].sum(1).mean()
+    assert metrics["excluded_per_image"] == pytest.approx(excluded)
+    assert metrics["outliers_per_image"] == pytest.approx((seen & ~inliers)[readable].sum(1).mean())
+    assert metrics["outliers_per_image"] <= metrics["excluded_per_image"]
     assert vote_q.shape == (len(choice), 3, 4) and np.all(weight[:, 0] == 11) and np.all(weight[:, 1:] <= 11)
     np.testing.assert_array_equal(pick, attitude_vote(jnp.asarray(vote_q), jnp.asarray(weight), 0.3))
     np.testing.assert_array_equal(q, vote_q[np.arange(len(q)), pick])
     assert metrics["voted"] == int((pick[readable] > 0).sum())
     assert not np.allclose(vote_q[:, 1], vote_q[:, 2])  # the voters' own poses
     assert 0 <= metrics["detection_checked"]["iou_mean"] <= 1
+
+
+def test_the_papers_outlier_count_is_of_the_points_sa_lmpe_refined_from():
+    """With pose.refine_from_inliers (the quick config) SA-LMPE never sees RANSAC's outliers:
+    a gross outlier RANSAC left out counts among the points the pose leaves out, not among
+    the outliers SA-LMPE removed (the paper's 0.7 per image)."""
+    from jaxpose.data.tango import TANGO_LANDMARKS
+    from jaxpose.geometry import Camera, project
+
+    cfg = load_config(str(cv_fold.QUICK_CONFIG), [])
+    assert cfg.pose.refine_from_inliers
+    camera, points = Camera.speed(), np.asarray(TANGO_LANDMARKS, float)
+    q, t = np.array([[0.9, 0.3, -0.2, 0.25]]), np.array([[0.2, -0.1, 12.0]])
+    q /= np.linalg.norm(q)
+    uv = np.array(project(jnp.asarray(q), jnp.asarray(t), jnp.asarray(points)[None], camera))
+    uv[0, 3] += 60.0
+    conf, boxes = np.ones(uv.shape[:2]), np.asarray(cv_fold.landmark_boxes(jnp.asarray(uv), camera, 0.1))
+    init, chosen_conf, depth = cv_fold.initial_poses(cfg, camera, points, uv, conf, boxes)
+    assert init.valid[0] and not init.inliers[0, 3] and init.inliers[0].sum() == 10
+    out = cv_fold.refined_poses(cfg, camera, points, init, chosen_conf, depth, uv)
+    assert out["refined_from"][0].sum() == 10 and not out["refined_from"][0, 3]
+    np.testing.assert_array_equal(out["start_q"], init.q)
+    valid = np.array([True])
+    assert cv_fold.outliers_per_image(out["refined_from"], out["inliers"], valid) == 0
+    assert cv_fold.outliers_per_image(np.all(np.isfinite(out["points2d"]), -1), out["inliers"], valid) == 1
 
 
 def test_metrics_report_and_figures(killed_then_resumed):
@@ -140,6 +178,7 @@ def test_metrics_report_and_figures(killed_then_resumed):
     assert "| Mean E_R (deg) |" in report and "paper, CV on real SPEED" in report
     # The tiny config's view voters vote: the refined column says so; without the vote it is SA-LMPE's.
     assert m["vote"] is True and "| metric | RANSAC init | SA-LMPE, then the vote |" in report
+    assert f"| Outliers SA-LMPE removed per image | – | {m['outliers_per_image']:.4f} | 0.7000 |" in report
     assert "| metric | RANSAC init | SA-LMPE |" in tables.table1({**m, "vote": False})
     assert "(1 unreadable, skipped)" in report
     # Invalid poses are counted and, like the challenge, scored with the others (the next test).
@@ -180,7 +219,6 @@ def test_the_refine_stage_votes_only_where_the_config_asks(killed_then_resumed, 
     import dataclasses
     import shutil
 
-    from jaxpose.config import load_config
     from jaxpose.data import open_training_split
     from jaxpose.landmarks import read_landmarks
 
@@ -200,7 +238,6 @@ def test_the_refine_stage_votes_only_where_the_config_asks(killed_then_resumed, 
 def test_a_voted_pose_carries_its_voters_points(killed_then_resumed, monkeypatch):
     """Where the vote takes a view voter's pose, every array of it is that voter's: its
     RANSAC's points (which metrics.json's outlier count reads), its inliers and its pose."""
-    from jaxpose.config import load_config
     from jaxpose.data import open_training_split
     from jaxpose.landmarks import read_landmarks
 
@@ -267,7 +304,6 @@ BESIDE_THEN_ALONE = textwrap.dedent(
     import jax
     import numpy as np
     from experiments import cv_fold
-    from jaxpose.config import load_config
     from jaxpose.data import fold_indices, open_split
     from jaxpose.landmarks import read_landmarks
     from jaxpose.train.loop import train
@@ -334,7 +370,6 @@ def test_an_ensemble_of_one_net_twice_predicts_as_the_net(killed_then_resumed, t
     import dataclasses
     import shutil
 
-    from jaxpose.config import load_config
     from jaxpose.data import fold_indices, open_training_split
     from jaxpose.landmarks import read_landmarks
 
@@ -398,7 +433,6 @@ def test_a_run_folder_keeps_its_config_but_records_new_runtime_settings(tmp_path
     naming it; a runtime setting (here the view voters) is taken, and config.json records it."""
     import dataclasses
 
-    from jaxpose.config import load_config
 
     cfg = load_config(str(cv_fold.QUICK_CONFIG), ["heatmaps.view_voters=false"])
     cv_fold._check_run_config(cfg, tmp_path)
@@ -412,6 +446,31 @@ def test_a_run_folder_keeps_its_config_but_records_new_runtime_settings(tmp_path
     voting = dataclasses.replace(cfg, heatmaps=dataclasses.replace(cfg.heatmaps, view_voters=True))
     cv_fold._check_run_config(voting, tmp_path)
     assert json.loads((tmp_path / "config.json").read_text())["heatmaps"]["view_voters"] is True
+
+
+def test_the_data_stage_finishes_a_synthetic_set_a_kill_interrupted(tmp_path):
+    """A synthetic set whose last file is missing is finished (the images on disk kept); a
+    whole one, or a folder the generator did not write (real SPEED), is used as it is."""
+    from jaxpose.data.synthetic import SYNTHETIC_LAST_FILE, write_dataset
+
+    root = tmp_path / "synthetic"
+    write_dataset(root, n=12, seed=3, scale=0.1, progress=False)
+    cfg = load_config(None, [f"data.root={root}", "synthetic.n=12", "synthetic.seed=3", "synthetic.scale=0.1"])
+    assert cv_fold.stage_data(cfg, False)["generated"] is False
+    labels = (root / "train.json").read_text()
+    kept = root / "images" / "train" / "img000001.jpg"
+    kept_mtime = kept.stat().st_mtime_ns
+    for name in ("train.json", SYNTHETIC_LAST_FILE):
+        (root / name).unlink()
+    (root / "images" / "train" / "img000002.jpg").unlink()
+    summary = cv_fold.stage_data(cfg, False)
+    assert summary["generated"] is True and summary["n_rendered"] == 1
+    assert (root / "train.json").read_text() == labels and (root / SYNTHETIC_LAST_FILE).exists()
+    assert kept.stat().st_mtime_ns == kept_mtime
+    speed = tmp_path / "speed"
+    speed.mkdir()
+    assert cv_fold.stage_data(load_config(None, [f"data.root={speed}"]), False)["generated"] is False
+    assert list(speed.iterdir()) == []
 
 
 def test_missing_annotations_stop_before_training(tmp_path, capsys):
@@ -446,7 +505,6 @@ def test_predict_test_needs_a_finished_run(tmp_path, capsys):
 def test_fold_all_pools_the_folds_images(killed_then_resumed, tmp_path, monkeypatch, capsys):
     """--fold all: means weighted by the folds' images, counts summed (its folds are the
     tiny run's metrics, the second with another S and half the images)."""
-    from jaxpose.config import load_config
 
     tmp, *_ = killed_then_resumed
     one = json.loads((tmp / "run" / "metrics.json").read_text())
@@ -468,10 +526,14 @@ def test_fold_all_pools_the_folds_images(killed_then_resumed, tmp_path, monkeypa
     assert agg["n_images"] == agg["refined"]["n_images"] == agg["init"]["n_images"] == n1 + n2
     np.testing.assert_allclose(agg["refined"]["S"], one["refined"]["S"] + n2 / (n1 + n2))
     assert agg["invalid_poses"] == 2 * one["invalid_poses"]
+    assert agg["skipped_images"] == 2 * one["skipped_images"] == 2
+    for k in ("outliers_per_image", "excluded_per_image", "lm_converged_rate", "init_valid_rate"):
+        assert agg[k] == pytest.approx(one[k]), k  # the second fold's are the first's
     np.testing.assert_allclose(agg["detection_checked"]["iou_mean"], (0.9 * n1 + 0.6 * n2) / (n1 + n2))
     assert agg["boxes_switched"] == 8
     assert json.loads((tmp_path / "all" / "metrics.json").read_text())["n_images"] == n1 + n2
     report = (tmp_path / "all" / "report.md").read_text()
+    assert "(2 unreadable, skipped)" in report
     assert f"after the landmark net's check (8 switched) {agg['detection_checked']['iou_mean']:.3f}" in report
     # One row per fold, the second with its own S and the image count.
     rows = [line for line in report.splitlines() if line.startswith(("| 1 |", "| 2 |"))]

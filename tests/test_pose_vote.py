@@ -33,6 +33,9 @@ TURNED_NEAR = [0.05, 0.05, np.pi]
         ([TRUTH, NEAR, TURNED], [11, 4, 20], 2),  # one voter outweighs the rest
         # The voters 0.25 rad to either side of the last one are 0.5 apart: 14, 14 and 21 for it.
         ([TURNED, [0.25, 0.0, 0.0], [-0.25, 0.0, 0.0], TRUTH], [11, 7, 7, 7], 3),
+        # A voter without inliers gets no support, though its neighbours' would outweigh the pooled pose.
+        ([TRUTH, TURNED, TURNED_NEAR, TURNED], [11, 0, 10, 10], 2),
+        ([TRUTH, TURNED, TURNED_NEAR], [11, 0, 0], 0),
     ],
 )
 def test_the_pose_with_the_most_support_wins_and_the_pooled_one_keeps_ties(poses, weight, want):

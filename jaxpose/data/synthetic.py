@@ -69,6 +69,10 @@ SOLAR_GAP_M = 0.006
 N_EARTH_TEXTURES = 4
 MAX_EARTH_TEXTURE_PX = 2048
 AUTO_WORKERS_MIN_IMAGES = 200
+# The generator's arguments, written first; the annotations, written last: a set holding
+# the first but not the last was interrupted (write_dataset finishes it).
+SYNTHETIC_META = "synthetic_meta.json"
+SYNTHETIC_LAST_FILE = "landmarks_2d.json"
 
 # Per material (MATERIAL_BODY, _SOLAR, _PANEL, _ANTENNA): albedo, specular weight, shininess.
 _ALBEDO = np.array([0.75, 0.4, 0.55, 0.8])
@@ -451,10 +455,10 @@ def _label(filename: str, scene: Scene) -> dict:
 
 def _check_or_write_meta(out: Path, meta: dict) -> None:
     """Refuse to mix sets: an existing set must have been made with the same arguments."""
-    path = out / "synthetic_meta.json"
+    path = out / SYNTHETIC_META
     if not path.exists():
         if (out / "images").exists() and any((out / "images").rglob("*.jpg")):
-            raise JaxposeInputError(f"{out}: holds images but no synthetic_meta.json; refusing to mix sets")
+            raise JaxposeInputError(f"{out}: holds images but no {SYNTHETIC_META}; refusing to mix sets")
         atomic_write_json(path, meta)
         return
     try:
@@ -583,13 +587,15 @@ def write_dataset(
     elapsed = time.perf_counter() - start
     rendered = rendered_train + rendered_test
 
+    # The camera first: a folder with labels but no camera.json reads as SPEED's full-size
+    # camera; the annotations last, the mark of a whole set (SYNTHETIC_LAST_FILE).
+    atomic_write_json(out / "camera.json", gen.camera.to_json(pixel_pitch_m=SPEED_PIXEL_PITCH_M / scale))
     atomic_write_json(out / "train.json", train)
     atomic_write_json(out / "test.json", [{"filename": e["filename"]} for e in test])
     atomic_write_json(out / "test_labels.json", test)
-    atomic_write_json(out / "camera.json", gen.camera.to_json(pixel_pitch_m=SPEED_PIXEL_PITCH_M / scale))
     # The paper's annotators clicked full-resolution SPEED images; a click of sigma px there
     # is sigma * scale px on the stored (downscaled) images.
-    atomic_write_json(out / "landmarks_2d.json", _annotations(train, gen.camera, seed, click_sigma_px * scale))
+    atomic_write_json(out / SYNTHETIC_LAST_FILE, _annotations(train, gen.camera, seed, click_sigma_px * scale))
     return {
         "n_train": n_train,
         "n_test": n_test,

@@ -24,9 +24,12 @@ def attitude_vote(
     """Per image, the index of the pose with the most support: the summed ``weight`` of the
     poses (itself included) within ``tol_rad`` of its attitude. Pose 0 (the pooled one) is
     kept where no other has strictly more; among the others the first wins ties. Poses with
-    a NaN quaternion support nothing and get no support."""
+    a NaN quaternion, or a weight of 0 (a voter whose SA-LMPE kept no inlier: its pose is
+    its RANSAC start), support nothing and get no support."""
     angle = rotation_angle_between(q[:, :, None], q[:, None, :])  # (b, p, p); NaN where either is
     close = jnp.nan_to_num(angle, nan=jnp.inf) < tol_rad
-    support = jnp.sum(jnp.where(close, jnp.nan_to_num(weight, nan=0.0)[:, None, :], 0.0), axis=2)
+    weight = jnp.nan_to_num(weight, nan=0.0)
+    support = jnp.sum(jnp.where(close, weight[:, None, :], 0.0), axis=2)
+    support = jnp.where(weight > 0, support, 0.0)
     best = jnp.argmax(support, axis=1)
     return jnp.where(support[:, 0] >= jnp.max(support, axis=1), 0, best)

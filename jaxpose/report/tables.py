@@ -35,7 +35,7 @@ def table1(metrics: dict) -> str:
     rows = [
         ("Mean IoU (detector / re-cropped landmarks)", det["iou_mean"], box["iou_mean"], PAPER_CV["iou_mean"]),
         ("Median IoU (detector / re-cropped landmarks)", det["iou_median"], box["iou_median"], PAPER_CV["iou_median"]),
-        ("Images with IoU < 0.5 (detector / landmarks)", det.get("iou_below_half"), box.get("iou_below_half"), None),
+        ("Share of images with IoU < 0.5 (detector / landmarks)", det.get("iou_below_half"), box.get("iou_below_half"), None),
         ("Mean E_R (deg)", init["E_R_deg_mean"], ref["E_R_deg_mean"], PAPER_CV["E_R_deg_mean"]),
         ("Median E_R (deg)", init["E_R_deg_median"], ref["E_R_deg_median"], PAPER_CV["E_R_deg_median"]),
         ("Mean E_T (m)", init["E_T_m_mean"], ref["E_T_m_mean"], PAPER_CV["E_T_m_mean"]),
@@ -45,7 +45,8 @@ def table1(metrics: dict) -> str:
         ("S_R", init["S_R"], ref["S_R"], None),
         ("S_T", init["S_T"], ref["S_T"], None),
         ("S (KPEC)", init["S"], ref["S"], PAPER_CV["S"]),
-        ("Outliers removed per image", None, metrics["outliers_per_image"], PAPER_CV["outliers_per_image"]),
+        ("Outliers SA-LMPE removed per image", None, metrics.get("outliers_per_image"), PAPER_CV["outliers_per_image"]),
+        ("Points the pose leaves out per image (RANSAC's and SA-LMPE's)", None, metrics.get("excluded_per_image"), None),
     ]
     lines = [
         f"| metric | RANSAC init | {'SA-LMPE, then the vote' if metrics.get('vote') else 'SA-LMPE'} | paper, CV on real SPEED |",
