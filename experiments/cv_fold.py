@@ -78,7 +78,7 @@ from jaxpose.pose.sharded import pad_batch
 from jaxpose.pose.vote import attitude_vote
 from jaxpose.report import figures, tables
 from jaxpose.stages import StageRunner
-from jaxpose.train.checkpoint import config_differences
+from jaxpose.train.checkpoint import config_differences, runtime_settings
 from jaxpose.train.config import TrainConfig
 from jaxpose.train.ensemble import stack_variables
 from jaxpose.train.loop import train
@@ -577,7 +577,9 @@ def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True, toget
     if writer:
         _check_run_config(cfg, run_dir)
     say = print if writer else _log.info
-    runner = StageRunner(run_dir, STAGES, echo=lambda line: say(label + line), writer=writer, sync=distributed.barrier)
+    # Each stage records the runtime settings it ran with: config.json holds the latest run's.
+    runner = StageRunner(run_dir, STAGES, echo=lambda line: say(label + line), writer=writer, sync=distributed.barrier,
+                         settings=runtime_settings(json.loads(json.dumps(config_to_dict(cfg)))))
     runner.run("data", lambda: stage_data(cfg, progress))
     ds = open_training_split(cfg.data)
     train_idx, held = fold_indices(len(ds), fold, cfg.data.n_folds)
@@ -619,7 +621,7 @@ def run_fold(cfg: Config, fold: int, run_dir: Path, progress: bool = True, toget
 def _check_run_config(cfg: Config, run_dir: Path) -> None:
     """A run folder belongs to one config: continuing it under another is refused. Runtime
     settings (jaxpose.train.config.RUNTIME_FIELDS) may change; config.json then records the
-    new ones, which the stages still to run use."""
+    new ones, which the stages still to run use (stages.json records each stage's)."""
     path = run_dir / "config.json"
     current = json.loads(json.dumps(config_to_dict(cfg)))
     if not path.exists():
@@ -630,7 +632,8 @@ def _check_run_config(cfg: Config, run_dir: Path) -> None:
     if diff:
         raise JaxposeInputError(f"{run_dir} was run with another config ({', '.join(diff)}); use another --out")
     if saved != current:
-        _log.info("%s: runtime settings changed since its first run; config.json now records this run's", path)
+        _log.info("%s: runtime settings changed since its first run; config.json now records this run's "
+                  "(stages.json, the ones each stage ran with)", path)
         atomic_write_json(path, current)
 
 

@@ -36,6 +36,7 @@ class StageRunner:
         echo: Callable[[str], None] = print,
         writer: bool = True,
         sync: Callable[[str], None] | None = None,
+        settings: dict | None = None,
     ):
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -44,6 +45,7 @@ class StageRunner:
         self.echo = echo
         self.writer = writer
         self.sync = sync
+        self.settings = settings  # recorded with each stage run (the settings that may change between runs)
         self.record = self._read()
 
     def _read(self) -> dict:
@@ -78,7 +80,8 @@ class StageRunner:
         summary = (fn() or {}) if self.writer or everywhere else None
         seconds = time.perf_counter() - start
         if self.writer:
-            self.record[name] = {"seconds": seconds, "summary": summary}
+            self.record[name] = {"seconds": seconds, "summary": summary,
+                                 **({"settings": self.settings} if self.settings is not None else {})}
             atomic_write_json(self.path, self.record)
         if self.sync is not None:
             self.sync(name)

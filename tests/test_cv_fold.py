@@ -281,6 +281,12 @@ def test_a_resume_checks_the_stored_boxes_its_settings_ask_for(killed_then_resum
                                                             "--set", f"detector.test_windows={windows}"]
     assert cv_fold.main(resumed) == 0
     metrics = json.loads((run / "metrics.json").read_text())
+    # Each stage records the settings it ran with; config.json, this run's.
+    record = json.loads((run / "stages.json").read_text())
+    assert record["detector"]["settings"]["detector.box_candidates"] == 2
+    assert record["landmark_net"]["settings"]["detector.box_candidates"] == 1
+    assert record["landmark_net"]["settings"]["detector.test_windows"] == json.loads(windows)
+    assert json.loads((run / "config.json").read_text())["detector"]["box_candidates"] == 1
     with np.load(run / "landmarks_pred.npz") as f, np.load(run / "boxes.npz") as b:
         assert b["candidate_boxes"].shape[1] == 4
         if checked is None:

@@ -29,6 +29,12 @@ def flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix[:-1]: list(tree) if isinstance(tree, tuple) else tree}
 
 
+def runtime_settings(config: dict) -> dict[str, Any]:
+    """The runtime settings (RUNTIME_FIELDS) of a config dict, by dotted name: those a run
+    folder may change between runs, so its stages record the ones each ran with."""
+    return {k: v for k, v in flatten(config).items() if k.rsplit(".", 1)[-1] in RUNTIME_FIELDS}
+
+
 def config_differences(saved: dict, current: dict) -> list[str]:
     """The settings that differ. A field absent from ``saved`` and at its default in
     ``current`` is not a difference: it was added since, and defaults keep the old behaviour."""
