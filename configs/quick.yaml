@@ -115,7 +115,10 @@ heatmaps:
   # 32, 17 / 14 poses replaced, median S unchanged. The voters chosen on fold 1 (the same vote
   # with the turned chain's four views: 0.1202, with all twelve views of the three chains: 0.1127).
   # Cost: ~1.6 minutes a fold (fold 1's predictions 184 -> 265 s, refine 4 -> 19 s).
-  # (docs/results.md: "2026-12-25 03:20", "03:40")
+  # On the four folds it was not designed on (3-6) it is a coin toss: 16 flips turned right, 15
+  # right poses turned wrong (fold 5: 0.1340 -> 0.1434); six folds pooled 0.1183 -> 0.1155,
+  # with the pooled pose's margin chosen on the other five folds (leave one out) 0.1174.
+  # (docs/results.md: "2026-12-25 03:20", "03:40", "07:30")
   view_voters: true
 train:
   seed: 0
