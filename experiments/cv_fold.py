@@ -217,6 +217,8 @@ def stage_detector(cfg, ds, truth, train_idx, held, run_dir: Path, progress: boo
               "candidate_window": windows} if several else {"boxes": boxes, "confidence": conf}
     if distributed.is_writer():
         atomic_write(run_dir / "boxes.npz", lambda p: np.savez(p, valid=valid, **arrays))
+    if not valid.any():
+        raise JaxposeInputError(f"{run_dir}: none of the {len(held)} held-out images was readable; nothing to score")
     return {**iou_report(truth.boxes[held][valid], arrays["boxes"][valid]), "skipped_images": int((~valid).sum())}
 
 
@@ -441,6 +443,8 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, m
     init = np.load(run_dir / "init.npz")
     ref = np.load(run_dir / "refined.npz")
     valid = lmp["valid"]
+    if not valid.any():
+        raise JaxposeInputError(f"{run_dir}: none of fold {fold}'s {len(valid)} held-out images was readable; nothing to score")
     q_gt, t_gt = ds.q[held][valid], ds.t[held][valid]
     return {
         "fold": fold,

@@ -159,6 +159,23 @@ def test_the_papers_outlier_count_is_of_the_points_sa_lmpe_refined_from():
     assert cv_fold.outliers_per_image(np.all(np.isfinite(out["points2d"]), -1), out["inliers"], valid) == 1
 
 
+def test_a_fold_without_a_readable_image_is_an_error_that_names_it(killed_then_resumed, tmp_path):
+    import shutil
+
+    from jaxpose.data import fold_indices, open_training_split
+
+    tmp, args, *_ = killed_then_resumed
+    for name in ("boxes.npz", "init.npz", "refined.npz"):
+        shutil.copy(tmp / "run" / name, tmp_path)
+    with np.load(tmp / "run" / "landmarks_pred.npz") as f:
+        np.savez(tmp_path / "landmarks_pred.npz", **{k: f[k] for k in f.files} | {"valid": np.zeros_like(f["valid"])})
+    cfg = load_config(args[1], [])
+    ds = open_training_split(cfg.data)
+    _, held = fold_indices(len(ds), 2, cfg.data.n_folds)
+    with pytest.raises(JaxposeInputError, match=f"{tmp_path}: none of fold 2's 6 held-out images was readable"):
+        cv_fold.fold_metrics(2, tmp_path, cv_fold.load_truth(tmp / "run"), held, ds, 0.1)
+
+
 def test_metrics_report_and_figures(killed_then_resumed):
     tmp, args, *_ = killed_then_resumed
     m = json.loads((tmp / "run" / "metrics.json").read_text())

@@ -14,6 +14,7 @@ from experiments import score as score_cli
 from jaxpose.errors import JaxposeInputError
 from jaxpose.metrics import (
     box_iou,
+    iou_report,
     kpec_score,
     pose_report,
     read_submission,
@@ -169,6 +170,13 @@ def test_writer_refuses_nan(tmp_path):
     with pytest.raises(JaxposeInputError, match="non-finite pose for 'a.jpg'"):
         write_submission(tmp_path / "s.csv", ["a.jpg"], np.array([[np.nan, 0, 0, 0]]), np.array([[0, 0, 5.0]]))
     assert not (tmp_path / "s.csv").exists()
+
+
+def test_reports_of_no_images_are_errors_not_nans():
+    with pytest.raises(JaxposeInputError, match="pose_report: no images"):
+        pose_report(np.zeros((0, 4)), np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 3)))
+    with pytest.raises(JaxposeInputError, match="iou_report: no boxes"):
+        iou_report(np.zeros((0, 4)), np.zeros((0, 4)))
 
 
 def test_pose_report_medians_of_scores():

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry import rotation_angle_between
 
 # SPEC2021 zeroes errors below the precision of its ground truth.
@@ -66,6 +67,8 @@ def pose_report(q_gt, t_gt, q, t) -> dict:
     E_T_m_mean/median, t_abs_m_mean/median (per axis x, y, z).
     """
     q_gt, t_gt, q, t = (np.asarray(a, dtype=np.float64) for a in (q_gt, t_gt, q, t))
+    if len(q_gt) == 0:  # every mean and median would be NaN
+        raise JaxposeInputError("pose_report: no images to score")
     s_r = np.asarray(rotation_error_rad(q_gt, q))
     s_t = np.asarray(translation_score(t_gt, t))
     e_r = np.degrees(s_r)
