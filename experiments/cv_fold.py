@@ -437,7 +437,7 @@ def _reprojection_errors(uv, points, q, t, camera) -> np.ndarray:
 
 
 def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, margin: float) -> dict:
-    """metrics.json of a fold, and the per-image arrays behind it (for aggregation)."""
+    """metrics.json's scores of a fold, from the arrays its stages wrote in ``run_dir``."""
     box = np.load(run_dir / "boxes.npz")
     lmp = np.load(run_dir / "landmarks_pred.npz")
     init = np.load(run_dir / "init.npz")
@@ -554,7 +554,8 @@ def write_report(run_dir: Path, metrics: dict, title: str) -> None:
             tables.table1(metrics),
             tables.box_line(metrics),
             tables.landmark_line(metrics),
-            *(["## Per fold", tables.per_fold_table(metrics["per_fold"])] if "per_fold" in metrics else []),
+            *(["## Per fold", "The pooled means above are over every fold's images; its medians are the folds' "
+               "medians averaged.", tables.per_fold_table(metrics["per_fold"])] if "per_fold" in metrics else []),
             *(["## Figures", figs] if figs else []),
             "## Time per stage",
             tables.timings_table(metrics["timings_s"]),

@@ -556,7 +556,7 @@ def test_fold_all_pools_the_folds_images(killed_then_resumed, tmp_path, monkeypa
     assert agg["boxes_switched"] == 8
     assert json.loads((tmp_path / "all" / "metrics.json").read_text())["n_images"] == n1 + n2
     report = (tmp_path / "all" / "report.md").read_text()
-    assert "(2 unreadable, skipped)" in report
+    assert "(2 unreadable, skipped)" in report and "medians are the folds' medians averaged" in report
     assert f"after the landmark net's check (8 switched) {agg['detection_checked']['iou_mean']:.3f}" in report
     # One row per fold, the second with its own S and the image count.
     rows = [line for line in report.splitlines() if line.startswith(("| 1 |", "| 2 |"))]
