@@ -19,6 +19,10 @@ synthetic:
 landmarks:
   margin: 0.1
 model:
+  # Width 24 (a probe, folds 1 and 2, the same detector): landmark median 1.38 -> 1.22 px on
+  # both, mean S before the vote 0.1079 -> 0.0938 / 0.1273 -> 0.1158, after it 0.0963 -> 0.1012
+  # / 0.1189 -> 0.1093; train step 0.74x. Not adopted yet: folds 3-6 unchecked.
+  # (docs/results.md: "2026-12-25 09:10")
   width: 16
   # Half the official stem: train step 64 vs 52 images/s (bench_train --train-step, 2 cores,
   # 1/4-resolution head); 27 epochs, fold 1, ground-truth boxes: 3.67 px median vs 3.97 with 64.
