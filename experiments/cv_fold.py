@@ -217,8 +217,7 @@ def stage_detector(cfg, ds, truth, train_idx, held, run_dir: Path, progress: boo
               "candidate_window": windows} if several else {"boxes": boxes, "confidence": conf}
     if distributed.is_writer():
         atomic_write(run_dir / "boxes.npz", lambda p: np.savez(p, valid=valid, **arrays))
-    if not valid.any():
-        raise JaxposeInputError(f"{run_dir}: none of the {len(held)} held-out images was readable; nothing to score")
+    _require_readable(run_dir, valid)
     return {**iou_report(truth.boxes[held][valid], arrays["boxes"][valid]), "skipped_images": int((~valid).sum())}
 
 
@@ -436,6 +435,19 @@ def _reprojection_errors(uv, points, q, t, camera) -> np.ndarray:
     return np.linalg.norm(uv - np.asarray(project(jnp.asarray(q), jnp.asarray(t), X, camera)), axis=-1)
 
 
+def _require_readable(run_dir: Path, valid: np.ndarray) -> None:
+    """A fold's scores need at least one readable held-out image (``valid``)."""
+    if not valid.any():
+        raise JaxposeInputError(f"{run_dir}: none of its {len(valid)} held-out images was readable; nothing to score")
+
+
+def chosen_points(ref, init) -> np.ndarray:
+    """Each refined pose's own points, (B, N, 2): the RANSAC choice it was refined from (a
+    view voter's where the vote took its pose; the pooled RANSAC's in runs from before
+    refined.npz stored them)."""
+    return ref["points2d"] if "points2d" in ref else init["points2d"]
+
+
 def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, margin: float) -> dict:
     """metrics.json's scores of a fold, from the arrays its stages wrote in ``run_dir``."""
     box = np.load(run_dir / "boxes.npz")
@@ -443,8 +455,8 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, m
     init = np.load(run_dir / "init.npz")
     ref = np.load(run_dir / "refined.npz")
     valid = lmp["valid"]
-    if not valid.any():
-        raise JaxposeInputError(f"{run_dir}: none of fold {fold}'s {len(valid)} held-out images was readable; nothing to score")
+    _require_readable(run_dir, valid)
+    points2d = chosen_points(ref, init)
     q_gt, t_gt = ds.q[held][valid], ds.t[held][valid]
     return {
         "fold": fold,
@@ -460,10 +472,8 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, m
         # (heatmaps.recrop passes, each cropped on the previous one's box).
         "detection_refined": iou_report(truth.boxes[held][valid], np.asarray(landmark_boxes(jnp.asarray(lmp["uv"]), ds.camera, margin))[valid]),
         "landmarks": _landmark_error(truth, held, lmp["uv"], valid),
-        # The points SA-LMPE refines: one candidate per landmark, chosen by RANSAC (a view
-        # voter's where the vote took its pose; the pooled RANSAC's in runs from before
-        # refined.npz stored them).
-        "landmarks_chosen": _landmark_error(truth, held, ref["points2d"] if "points2d" in ref else init["points2d"], valid),
+        # The points SA-LMPE refines: one candidate per landmark, chosen by RANSAC.
+        "landmarks_chosen": _landmark_error(truth, held, points2d, valid),
         "init": pose_report(q_gt, t_gt, init["q"][valid], init["t"][valid]),
         "refined": pose_report(q_gt, t_gt, ref["q"][valid], ref["t"][valid]),
         # The paper's count: points SA-LMPE itself removed of those it refined from (absent in
@@ -471,9 +481,8 @@ def fold_metrics(fold: int, run_dir: Path, truth: Truth, held: np.ndarray, ds, m
         **({"outliers_per_image": outliers_per_image(ref["refined_from"], ref["inliers"], valid)}
            if "refined_from" in ref else {}),
         # ... and every usable point the final pose leaves out: with pose.refine_from_inliers,
-        # RANSAC's outliers too (each pose's own points: a view voter's where the vote took it).
-        "excluded_per_image": outliers_per_image(
-            np.all(np.isfinite(ref["points2d"] if "points2d" in ref else init["points2d"]), -1), ref["inliers"], valid),
+        # RANSAC's outliers too.
+        "excluded_per_image": outliers_per_image(np.all(np.isfinite(points2d), -1), ref["inliers"], valid),
         # Invalid poses are scored as they are (the challenge scores every image): counted here.
         "invalid_poses": int((~ref["valid"][valid]).sum()),
         # Of those, the ones whose translation pose.box_fallback_iou fitted to the landmarks' box
@@ -518,8 +527,7 @@ def stage_report(run_dir, truth, held, ds, points, rng_seed: int = 0) -> dict:
     figures.error_histograms(
         {
             "RANSAC init": _reprojection_errors(init["points2d"][valid], points, init["q"][valid], init["t"][valid], ds.camera),
-            "SA-LMPE": _reprojection_errors(ref["points2d"][valid] if "points2d" in ref else init["points2d"][valid],
-                                            points, ref["q"][valid], ref["t"][valid], ds.camera),
+            "SA-LMPE": _reprojection_errors(chosen_points(ref, init)[valid], points, ref["q"][valid], ref["t"][valid], ds.camera),
         },
         fig_dir / "reprojection_errors.png",
     )

@@ -172,7 +172,7 @@ def test_a_fold_without_a_readable_image_is_an_error_that_names_it(killed_then_r
     cfg = load_config(args[1], [])
     ds = open_training_split(cfg.data)
     _, held = fold_indices(len(ds), 2, cfg.data.n_folds)
-    with pytest.raises(JaxposeInputError, match=f"{tmp_path}: none of fold 2's 6 held-out images was readable"):
+    with pytest.raises(JaxposeInputError, match=f"{tmp_path}: none of its 6 held-out images was readable"):
         cv_fold.fold_metrics(2, tmp_path, cv_fold.load_truth(tmp / "run"), held, ds, 0.1)
 
 

@@ -29,10 +29,15 @@ def flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix[:-1]: list(tree) if isinstance(tree, tuple) else tree}
 
 
+def _is_runtime(key: str) -> bool:
+    """Whether a dotted config name is a runtime setting (RUNTIME_FIELDS, by its last part)."""
+    return key.rsplit(".", 1)[-1] in RUNTIME_FIELDS
+
+
 def runtime_settings(config: dict) -> dict[str, Any]:
     """The runtime settings (RUNTIME_FIELDS) of a config dict, by dotted name: those a run
     folder may change between runs, so its stages record the ones each ran with."""
-    return {k: v for k, v in flatten(config).items() if k.rsplit(".", 1)[-1] in RUNTIME_FIELDS}
+    return {k: v for k, v in flatten(config).items() if _is_runtime(k)}
 
 
 def config_differences(saved: dict, current: dict) -> list[str]:
@@ -47,7 +52,7 @@ def config_differences(saved: dict, current: dict) -> list[str]:
     return [
         f"{k}: checkpoint has {a.get(k, '<absent>')!r}, this run has {b.get(k, '<absent>')!r}"
         for k in keys
-        if k.rsplit(".", 1)[-1] not in RUNTIME_FIELDS and a.get(k) != b.get(k)
+        if not _is_runtime(k) and a.get(k) != b.get(k)
     ]
 
 
