@@ -280,6 +280,21 @@ def _asked_boxes(windows: np.ndarray, det) -> np.ndarray:
     return np.array(columns)
 
 
+def _asked_candidates(per_chain: int | None, stored: int, hm) -> np.ndarray:
+    """Columns of the stored landmark candidates (``stored`` per landmark, the chains' side by
+    side, ``per_chain`` each; None in runs from before it was stored) that the config asks
+    for: the first ``heatmaps.candidates`` of each chain. All of them, with a warning, where
+    the stored ones cannot give that (other chains, or fewer candidates than asked)."""
+    chains = len(hm.chain_margins)
+    if per_chain is None or stored != per_chain * chains or hm.candidates > per_chain:
+        if per_chain is not None or stored != hm.points_per_landmark:
+            _log.warning("heatmaps.candidates and first_margin ask for %d points per landmark; the landmark_net "
+                         "stage stored %d: RANSAC uses those (rerun the stage to change them)",
+                         hm.points_per_landmark, stored)
+        return np.arange(stored)
+    return (np.arange(chains)[:, None] * per_chain + np.arange(hm.candidates)).ravel()
+
+
 def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, progress: bool, trained=None) -> dict:
     """``trained()``: the state of a training that ran beside the detector (waits for it)."""
     with np.load(run_dir / "boxes.npz") as f:
@@ -311,8 +326,8 @@ def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, p
                                         candidates=candidates, progress=progress)
     valid &= box_valid
     # uv / confidence: the decoder's point per landmark; with candidates, all of them too.
-    arrays = {"uv": uv[:, :, 0], "confidence": conf[:, :, 0], "candidates_uv": uv, "candidates_confidence": conf} \
-        if candidates else {"uv": uv, "confidence": conf}
+    arrays = {"uv": uv[:, :, 0], "confidence": conf[:, :, 0], "candidates_uv": uv, "candidates_confidence": conf,
+              "candidates_per_chain": cfg.heatmaps.candidates} if candidates else {"uv": uv, "confidence": conf}
     if cfg.heatmaps.view_voters:
         arrays["voter_uv"], arrays["voter_confidence"], voters_valid = predict_voters(
             ds, points, cfg, truth, nets.variables, held, boxes, nets.ensemble, progress=progress)
@@ -354,8 +369,13 @@ def crop_boxes(run_dir: Path) -> np.ndarray:
 
 def stage_init(cfg, ds, points, run_dir: Path) -> dict:
     with np.load(run_dir / "landmarks_pred.npz") as f:
-        key = "candidates_" if "candidates_uv" in f else ""
-        uv, conf = f[key + "uv"], f[key + "confidence"]
+        uv, conf = f["uv"], f["confidence"]
+        if "candidates_uv" in f:
+            # heatmaps.candidates is a runtime setting: a rerun of this stage may ask for fewer.
+            per_chain = int(f["candidates_per_chain"]) if "candidates_per_chain" in f else None
+            columns = _asked_candidates(per_chain, f["candidates_uv"].shape[2], cfg.heatmaps)
+            if len(columns) > 1:
+                uv, conf = f["candidates_uv"][:, :, columns], f["candidates_confidence"][:, :, columns]
     boxes = crop_boxes(run_dir)
     init, chosen_conf, depth = initial_poses(cfg, ds.camera, points, uv, conf, boxes)
     atomic_write(run_dir / "init.npz", lambda p: np.savez(
@@ -417,6 +437,8 @@ def stage_refine(cfg, ds, points, run_dir: Path) -> dict:
         uv = f["uv"]
         # The setting decides, not the file: a resume with view_voters off after a stage that stored them does not vote.
         voters = (f["voter_uv"], f["voter_confidence"]) if "voter_uv" in f and cfg.heatmaps.view_voters else None
+        if voters is not None and cfg.heatmaps.candidates < voters[0].shape[3]:  # as the pooled ones (stage_init)
+            voters = (voters[0][:, :, :, : cfg.heatmaps.candidates], voters[1][:, :, :, : cfg.heatmaps.candidates])
     if cfg.heatmaps.view_voters and voters is None:
         _log.warning("heatmaps.view_voters: the landmark_net stage stored no voters' landmarks; no vote")
     t_start = time.perf_counter()

@@ -316,6 +316,53 @@ def test_a_resume_checks_the_stored_boxes_its_settings_ask_for(killed_then_resum
             assert metrics["boxes_switched"] == int((f["box_choice"] > 0).sum())
 
 
+@pytest.mark.parametrize("asked, columns", [(2, [0, 1, 2, 3]), (1, [0, 2])])
+def test_a_rerun_init_takes_the_stored_candidates_its_settings_ask_for(killed_then_resumed, tmp_path, asked, columns):
+    """heatmaps.candidates is a runtime setting: the init stage rerun with one candidate per
+    chain (the landmark_net stage stored two from each of two chains) runs RANSAC on the
+    first of each chain, as a prediction with that setting would have given it."""
+    import shutil
+
+    from jaxpose.data import open_training_split
+    from jaxpose.landmarks import read_landmarks
+
+    tmp, args, *_ = killed_then_resumed
+    run = tmp / "run"
+    for name in ("landmarks_pred.npz", "boxes.npz"):
+        shutil.copy(run / name, tmp_path)
+    cfg = load_config(args[1], [f"heatmaps.candidates={asked}"])
+    ds = open_training_split(cfg.data)
+    points = np.asarray(read_landmarks(run / "landmarks.json").points)
+    cv_fold.stage_init(cfg, ds, points, tmp_path)
+    with np.load(run / "landmarks_pred.npz") as f:
+        assert int(f["candidates_per_chain"]) == 2 and f["candidates_uv"].shape[2] == 4
+        uv, conf = f["candidates_uv"][:, :, columns], f["candidates_confidence"][:, :, columns]
+    expected, _, _ = cv_fold.initial_poses(cfg, ds.camera, points, uv, conf, cv_fold.crop_boxes(tmp_path))
+    with np.load(tmp_path / "init.npz") as f:
+        assert f["choice"].max() < len(columns)
+        for k in ("q", "t", "valid", "choice", "points2d"):
+            np.testing.assert_array_equal(f[k], getattr(expected, k), err_msg=k)
+
+
+@pytest.mark.parametrize(
+    "per_chain, stored, overrides, columns, warns",
+    [
+        (3, 6, ["heatmaps.candidates=2", "heatmaps.first_margin=[1.6, 1.0]"], [0, 1, 3, 4], False),
+        (3, 6, ["heatmaps.candidates=3", "heatmaps.first_margin=[1.6, 1.0]"], [0, 1, 2, 3, 4, 5], False),
+        (2, 4, ["heatmaps.candidates=3", "heatmaps.first_margin=[1.6, 1.0]"], [0, 1, 2, 3], True),  # more than stored
+        (2, 4, ["heatmaps.candidates=2", "heatmaps.first_margin=1.6"], [0, 1, 2, 3], True),  # other chains
+        (None, 4, ["heatmaps.candidates=2", "heatmaps.first_margin=[1.6, 1.0]"], [0, 1, 2, 3], False),  # old run, as asked
+        (None, 4, ["heatmaps.candidates=1", "heatmaps.first_margin=[1.6, 1.0]"], [0, 1, 2, 3], True),
+    ],
+)
+def test_the_stored_candidate_columns_a_config_asks_for(per_chain, stored, overrides, columns, warns, caplog):
+    hm = load_config(None, overrides).heatmaps
+    with caplog.at_level("WARNING", logger=cv_fold._log.name):
+        got = cv_fold._asked_candidates(per_chain, stored, hm)
+    np.testing.assert_array_equal(got, columns)
+    assert ("RANSAC uses those" in caplog.text) == warns
+
+
 # In a subprocess with the compiler users get: under the suite's
 # `--xla_cpu_use_fusion_emitters=false` (tests/conftest.py) the net trained beside the detector
 # differs from the one trained alone, deterministically (probably rounding, which Adam amplifies
