@@ -318,9 +318,10 @@ def test_a_resume_checks_the_stored_boxes_its_settings_ask_for(killed_then_resum
 
 @pytest.mark.parametrize("asked, columns", [(2, [0, 1, 2, 3]), (1, [0, 2])])
 def test_a_rerun_init_takes_the_stored_candidates_its_settings_ask_for(killed_then_resumed, tmp_path, asked, columns):
-    """heatmaps.candidates is a runtime setting: the init stage rerun with one candidate per
-    chain (the landmark_net stage stored two from each of two chains) runs RANSAC on the
-    first of each chain, as a prediction with that setting would have given it."""
+    """heatmaps.candidates is a runtime setting: the init and refine stages rerun with one
+    candidate per chain (the landmark_net stage stored two from each of two chains, and two
+    per view voter) run RANSAC on the first of each chain and of each voter, as a prediction
+    with that setting would have given them."""
     import shutil
 
     from jaxpose.data import open_training_split
@@ -342,6 +343,13 @@ def test_a_rerun_init_takes_the_stored_candidates_its_settings_ask_for(killed_th
         assert f["choice"].max() < len(columns)
         for k in ("q", "t", "valid", "choice", "points2d"):
             np.testing.assert_array_equal(f[k], getattr(expected, k), err_msg=k)
+    cv_fold.stage_refine(cfg, ds, points, tmp_path)
+    with np.load(run / "landmarks_pred.npz") as f:
+        voter_uv, voter_conf = f["voter_uv"][:, 0, :, :asked], f["voter_confidence"][:, 0, :, :asked]
+    init, conf, depth = cv_fold.initial_poses(cfg, ds.camera, points, voter_uv, voter_conf, cv_fold.crop_boxes(tmp_path))
+    voter = cv_fold.refined_poses(cfg, ds.camera, points, init, conf, depth, voter_uv[:, :, 0])
+    with np.load(tmp_path / "refined.npz") as f:
+        np.testing.assert_array_equal(f["vote_q"][:, 1], voter["q"])
 
 
 @pytest.mark.parametrize(
