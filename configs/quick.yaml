@@ -24,7 +24,7 @@ model:
   # 0.1180 -> 0.0964 / 0.0996 -> 0.0703 (the four pooled 0.1082 -> 0.0943), before it 0.1079 ->
   # 0.0938 / 0.1273 -> 0.1158 / 0.1224 -> 0.0999 / 0.1001 -> 0.0774; median S 0.021-0.022 ->
   # 0.020, median E_R 0.90-1.00 -> 0.84-0.90 deg. Train step 0.74x (42.6-45.6 against 58.3-59.9
-  # images/s): ~+35% of the landmark net's training. (docs/results.md: "2026-12-25 09:10", "11:15")
+  # images/s): ~+35% of the landmark net's training. (docs/results.md: "2026-12-25 09:10", "11:05")
   width: 24
   # Half the official stem: train step 64 vs 52 images/s (bench_train --train-step, 2 cores,
   # 1/4-resolution head); 27 epochs, fold 1, ground-truth boxes: 3.67 px median vs 3.97 with 64.
@@ -126,7 +126,7 @@ heatmaps:
   # with the pooled pose's margin chosen on the other five folds (leave one out) 0.1174.
   # With the width-24 net (folds 1-4) it undid 10 flips and made 7: 0.0967 -> 0.0943 pooled,
   # fold 1 alone worse (0.0938 -> 0.1012). (docs/results.md: "2026-12-25 03:20", "03:40",
-  # "07:30", "11:15")
+  # "07:30", "11:05")
   view_voters: true
 train:
   seed: 0
