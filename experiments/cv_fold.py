@@ -295,6 +295,15 @@ def _asked_candidates(per_chain: int | None, stored: int, hm) -> np.ndarray:
     return (np.arange(chains)[:, None] * per_chain + np.arange(hm.candidates)).ravel()
 
 
+def _asked_voter_candidates(stored: int, hm) -> int:
+    """How many of each view voter's ``stored`` candidates (one chain) the config asks for: the
+    first ``heatmaps.candidates``; all of them, with a warning, where fewer were stored."""
+    if hm.candidates > stored:
+        _log.warning("heatmaps.candidates asks for %d points per landmark of each view voter; the landmark_net "
+                     "stage stored %d: the voters use those (rerun the stage to change them)", hm.candidates, stored)
+    return min(hm.candidates, stored)
+
+
 def stage_landmark_net(cfg, ds, points, truth, train_idx, held, run_dir: Path, progress: bool, trained=None) -> dict:
     """``trained()``: the state of a training that ran beside the detector (waits for it)."""
     with np.load(run_dir / "boxes.npz") as f:
@@ -437,8 +446,9 @@ def stage_refine(cfg, ds, points, run_dir: Path) -> dict:
         uv = f["uv"]
         # The setting decides, not the file: a resume with view_voters off after a stage that stored them does not vote.
         voters = (f["voter_uv"], f["voter_confidence"]) if "voter_uv" in f and cfg.heatmaps.view_voters else None
-        if voters is not None and cfg.heatmaps.candidates < voters[0].shape[3]:  # as the pooled ones (stage_init)
-            voters = (voters[0][:, :, :, : cfg.heatmaps.candidates], voters[1][:, :, :, : cfg.heatmaps.candidates])
+        if voters is not None:  # as the pooled ones (stage_init)
+            k = _asked_voter_candidates(voters[0].shape[3], cfg.heatmaps)
+            voters = (voters[0][:, :, :, :k], voters[1][:, :, :, :k])
     if cfg.heatmaps.view_voters and voters is None:
         _log.warning("heatmaps.view_voters: the landmark_net stage stored no voters' landmarks; no vote")
     t_start = time.perf_counter()

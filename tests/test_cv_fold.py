@@ -371,6 +371,14 @@ def test_the_stored_candidate_columns_a_config_asks_for(per_chain, stored, overr
     assert ("RANSAC uses those" in caplog.text) == warns
 
 
+@pytest.mark.parametrize("stored, asked, k, warns", [(2, 1, 1, False), (2, 2, 2, False), (2, 3, 2, True)])
+def test_the_stored_voter_candidates_a_config_asks_for(stored, asked, k, warns, caplog):
+    hm = load_config(None, [f"heatmaps.candidates={asked}"]).heatmaps
+    with caplog.at_level("WARNING", logger=cv_fold._log.name):
+        assert cv_fold._asked_voter_candidates(stored, hm) == k
+    assert ("the voters use those" in caplog.text) == warns
+
+
 # In a subprocess with the compiler users get: under the suite's
 # `--xla_cpu_use_fusion_emitters=false` (tests/conftest.py) the net trained beside the detector
 # differs from the one trained alone, deterministically (probably rounding, which Adam amplifies
