@@ -19,13 +19,14 @@ synthetic:
 landmarks:
   margin: 0.1
 model:
-  # Width 24 instead of 16, folds 1-5, each fold's detector, one seed: landmark median 1.38-1.55
-  # -> 1.21-1.36 px on every fold; mean S after the vote 0.0963 -> 0.1012 / 0.1189 -> 0.1093 /
-  # 0.1180 -> 0.0964 / 0.0996 -> 0.0703 / 0.1434 -> 0.1070 (the five pooled 0.1152 -> 0.0968),
-  # before it 0.1079 -> 0.0938 / 0.1273 -> 0.1158 / 0.1224 -> 0.0999 / 0.1001 -> 0.0774 / 0.1340
-  # -> 0.1051; median S 0.021-0.023 -> 0.020-0.021, median E_R 0.90-1.00 -> 0.84-0.90 deg. Train
-  # step 0.74x (42.6-45.6 against 58.3-59.9 images/s): ~+35% of the landmark net's training.
-  # (docs/results.md: "2026-12-25 09:10", "11:05", "12:10")
+  # Width 24 instead of 16, all six folds, each fold's detector, one seed: landmark median
+  # 1.38-1.55 -> 1.21-1.41 px on every fold; mean S after the vote 0.0963 -> 0.1012 / 0.1189 ->
+  # 0.1093 / 0.1180 -> 0.0964 / 0.0996 -> 0.0703 / 0.1434 -> 0.1070 / 0.1166 -> 0.1224 (the six
+  # pooled 0.1155 -> 0.1011), before it 0.1079 -> 0.0938 / 0.1273 -> 0.1158 / 0.1224 -> 0.0999 /
+  # 0.1001 -> 0.0774 / 0.1340 -> 0.1051 / 0.1180 -> 0.1285 (pooled 0.1183 -> 0.1034); median S
+  # 0.021-0.023 -> 0.020-0.023, median E_R 0.90-1.03 -> 0.84-0.98 deg. Train step 0.74x
+  # (42.6-45.6 against 58.3-59.9 images/s): ~+35% of the landmark net's training.
+  # (docs/results.md: "2026-12-25 09:10", "11:05", "12:10", "13:25")
   width: 24
   # Half the official stem: train step 64 vs 52 images/s (bench_train --train-step, 2 cores,
   # 1/4-resolution head); 27 epochs, fold 1, ground-truth boxes: 3.67 px median vs 3.97 with 64.
@@ -125,9 +126,9 @@ heatmaps:
   # On the four folds it was not designed on (3-6) it is a coin toss: 16 flips turned right, 15
   # right poses turned wrong (fold 5: 0.1340 -> 0.1434); six folds pooled 0.1183 -> 0.1155,
   # with the pooled pose's margin chosen on the other five folds (leave one out) 0.1174.
-  # With the width-24 net (folds 1-5) it undid 10 flips and made 8: 0.0984 -> 0.0968 pooled,
+  # With the width-24 net (six folds) it undid 14 flips and made 11: 0.1034 -> 0.1011 pooled,
   # folds 1 and 5 worse (0.0938 -> 0.1012, 0.1051 -> 0.1070). (docs/results.md: "2026-12-25
-  # 03:20", "03:40", "07:30", "11:05", "12:10")
+  # 03:20", "03:40", "07:30", "11:05", "12:10", "13:25")
   view_voters: true
 train:
   seed: 0
