@@ -245,4 +245,7 @@ def salmpe(
     config's. Computes in ``config.dtype``, in one jit-compiled call. Differentiable with
     respect to every float field of ``corr`` and the schedule (``config.adjoint``).
     """
+    # Cast before the jit, not in it: float32 landmarks (a net's) then reuse the compilation
+    # float64 ones made.
+    corr = corr.astype(_dtype(config))
     return salmpe_jit(corr, Schedule.from_config(config) if schedule is None else schedule, config=config)

@@ -86,5 +86,6 @@ def salmpe_sharded(
     devices); the same result as on one device. Any batch size."""
     mesh = refine_mesh(devices)
     schedule = Schedule.from_config(config) if schedule is None else schedule
+    corr = corr.astype(config.dtype)  # as in `salmpe`: one compilation for float32 and float64 landmarks
     out = sharded_salmpe_jit(config, mesh)(*place(pad_batch(corr, mesh.size), schedule, mesh))
     return jax.tree.map(lambda a: a[: corr.batch], out)
