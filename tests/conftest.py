@@ -16,13 +16,19 @@ import pytest
 # the MLIR fusion emitters: the suite's time is mostly compiling programs that then run a few
 # times on tiny shapes (the level: 4 min 20 s against 6 min 30 s, docs/results.md, "2026-12-17
 # 01:08"; the emitters: a third less CPU, "2026-12-22 17:00"; one test needs the users'
-# emitters and runs in a subprocess without them, tests/test_cv_fold.py).
+# emitters and runs in a subprocess without them, tests/test_cv_fold.py). With them, the
+# fast-compile preset, LLVM's expensive passes off and the LLVM module compiled in one part:
+# the suite 0.80-1.00x as long in four back-to-back pairs ("2026-12-25 17:00").
 # JAXPOSE_TEST_XLA_OPT=default runs the suite with the compiler users get. Set before JAX
 # starts its backend (and only if the level is not set already: xdist's workers inherit the
 # controller's); subprocesses inherit it, and the tests that set XLA_FLAGS for them add to it.
 _flags = os.environ.get("XLA_FLAGS", "")
 if os.environ.get("JAXPOSE_TEST_XLA_OPT") != "default" and "--xla_backend_optimization_level" not in _flags:
-    os.environ["XLA_FLAGS"] = f"{_flags} --xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false".strip()
+    os.environ["XLA_FLAGS"] = " ".join([
+        _flags, "--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false",
+        "--xla_cpu_opt_preset=CPU_OPT_PRESET_FAST_COMPILE", "--xla_llvm_disable_expensive_passes=true",
+        "--xla_cpu_parallel_codegen_split_count=1",
+    ]).strip()
 
 import jax  # noqa: E402
 

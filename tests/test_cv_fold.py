@@ -390,6 +390,7 @@ BESIDE_THEN_ALONE = textwrap.dedent(
     import jax
     import numpy as np
     from experiments import cv_fold
+    from jaxpose.config import load_config
     from jaxpose.data import fold_indices, open_split
     from jaxpose.landmarks import read_landmarks
     from jaxpose.train.loop import train
