@@ -13,7 +13,6 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from experiments.bench_refine import SPEED_K, make_fold
-from jaxpose import compilation
 from jaxpose.data.tango import TANGO_LANDMARKS
 from jaxpose.errors import JaxposeInputError
 from jaxpose.geometry.host import project_np
@@ -67,11 +66,11 @@ def test_float32_landmarks_reuse_the_float64_compilation(noisy):
     """`salmpe` casts its input to pose.dtype before its jit: a net's float32 landmarks do not
     compile SA-LMPE again (each compilation of it is seconds)."""
     fold, q0, t0, res64 = noisy
-    stats = compilation.count_compilations()
-    before = stats.per_function.get("jit(salmpe_jit)", 0)
+    before = salmpe_jit._cache_size()  # the jit's traced signatures (the fixture's made one)
+    assert before > 0
     f32 = lambda a: np.asarray(a, np.float32)
     res32 = run(f32(fold["points2d"]), f32(q0), f32(t0), f32(fold["confidence"]))
-    assert stats.per_function.get("jit(salmpe_jit)", 0) == before
+    assert salmpe_jit._cache_size() == before
     assert res32.q.dtype == np.float64
     # The same refinement of inputs rounded to float32 (~1e-4 px at these coordinates).
     np.testing.assert_allclose(res32.q, res64.q, atol=1e-5)
