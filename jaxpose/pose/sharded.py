@@ -24,7 +24,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxpose.errors import JaxposeInputError
 from jaxpose.pose.config import RefineConfig
 from jaxpose.pose.correspondences import Correspondences
-from jaxpose.pose.salmpe import SALMPEResult, Schedule, salmpe_jit
+from jaxpose.pose.salmpe import SALMPEResult, Schedule, _dtype, salmpe_jit
 
 AXIS = "batch"
 _HOST_DEVICES = "--xla_force_host_platform_device_count"
@@ -86,6 +86,6 @@ def salmpe_sharded(
     devices); the same result as on one device. Any batch size."""
     mesh = refine_mesh(devices)
     schedule = Schedule.from_config(config) if schedule is None else schedule
-    corr = corr.astype(config.dtype)  # as in `salmpe`: one compilation for float32 and float64 landmarks
+    corr = corr.astype(_dtype(config))  # as in `salmpe`: one compilation for float32 and float64 landmarks
     out = sharded_salmpe_jit(config, mesh)(*place(pad_batch(corr, mesh.size), schedule, mesh))
     return jax.tree.map(lambda a: a[: corr.batch], out)
